@@ -1,0 +1,1 @@
+"""Benchmarks run by `bin/benchmark NAME`: each module has `main(argv) -> int`."""

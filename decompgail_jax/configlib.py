@@ -1,0 +1,69 @@
+"""Loading `ml_collections` config files: `path/to/file.py[:arg]` plus `key=value` overrides."""
+from __future__ import annotations
+
+import ast
+import importlib.util
+import os
+from typing import Sequence
+
+import ml_collections
+
+from decompgail_jax.errors import UserError
+
+
+def load_config(spec: str, overrides: Sequence[str] = ()) -> ml_collections.ConfigDict:
+  """Loads `FILE.py[:ARG]` by calling its `get_config(ARG)`, then applies `a.b=value` overrides.
+
+  The result is locked: an override of a key that does not exist is a one-line `UserError`.
+  """
+  path, _, arg = spec.partition(":")
+  if not os.path.isfile(path):
+    raise UserError(f"{path}: config file not found")
+  mod_spec = importlib.util.spec_from_file_location(f"_config_{abs(hash(path))}", path)
+  mod = importlib.util.module_from_spec(mod_spec)
+  try:
+    mod_spec.loader.exec_module(mod)
+  except Exception as e:
+    raise UserError(f"{path}: cannot load config ({type(e).__name__}: {e})") from None
+  if not hasattr(mod, "get_config"):
+    raise UserError(f"{path}: no get_config() function")
+  try:
+    cfg = mod.get_config(arg) if arg else mod.get_config()
+  except (KeyError, ValueError) as e:
+    raise UserError(f"{path}: bad config argument {arg!r} ({e})") from None
+  cfg = ml_collections.ConfigDict(cfg)
+  apply_overrides(cfg, overrides, source=spec)
+  cfg.lock()
+  return cfg
+
+
+def _parse_value(text: str):
+  try:
+    return ast.literal_eval(text)
+  except (ValueError, SyntaxError):
+    return text
+
+
+def apply_overrides(cfg: ml_collections.ConfigDict, overrides: Sequence[str], source: str = "config") -> None:
+  for ov in overrides:
+    key, eq, value = ov.partition("=")
+    if not eq:
+      raise UserError(f"{source}: override {ov!r} is not of the form key=value")
+    node = cfg
+    parts = key.split(".")
+    for p in parts[:-1]:
+      if p not in node:
+        raise UserError(f"{source}: no config field {key!r}")
+      node = node[p]
+    if parts[-1] not in node:
+      raise UserError(f"{source}: no config field {key!r}")
+    old = node[parts[-1]]
+    new = _parse_value(value)
+    if isinstance(old, bool) and not isinstance(new, bool):
+      raise UserError(f"{source}: field {key!r} wants a bool, got {value!r}")
+    if isinstance(old, (int, float)) and not isinstance(old, bool) and isinstance(new, (int, float)):
+      new = type(old)(new) if isinstance(old, float) else new
+    try:
+      node[parts[-1]] = new
+    except (TypeError, ValueError) as e:
+      raise UserError(f"{source}: bad value {value!r} for field {key!r} ({e})") from None
