@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import traceback
 from typing import Callable, Sequence
@@ -22,7 +23,7 @@ def run(main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] 
   """Runs `main(argv)`; user errors become `prog: error: <one line>` on stderr and exit code 2."""
   argv = list(sys.argv[1:] if argv is None else argv)
   debug = "--debug" in argv
-  prog = sys.argv[0].rsplit("/", 1)[-1]
+  prog = os.environ.get("DECOMPGAIL_PROG") or sys.argv[0].rsplit("/", 1)[-1].removesuffix(".py")
   try:
     rc = main(argv)
   except KeyboardInterrupt:

@@ -1,0 +1,32 @@
+"""Data settings for a real WOMD download (v1.2.x `scenario/` TFRecords).
+
+Point it at the folder that holds the `training/`, `validation/` and `testing/` sub-folders of the
+download's `scenario/` directory (the files are named like `training.tfrecord-00000-of-01000`):
+
+  bin/preprocess --config configs/data_womd.py:/data/womd/uncompressed/scenario \
+      --split validation --output cache/validation --workers 12
+
+With the root given as the config argument, `--input` may be left out (it defaults to
+`ROOT/SPLIT`); `--input GLOB` overrides it. The testing split has only 11 steps per scenario; it is
+padded to 91 steps with invalid states.
+
+The maxima are sized for WOMD (smart_catk.md 2.4 estimates 930-2920 map tokens per scene, mean
+~1840); a scenario that overflows a metric maximum is skipped and named in manifest.json, and
+the summary of `bin/preprocess` prints the largest counts seen so they can be raised.
+"""
+import os
+
+from decompgail_jax.data.config import default_data_config
+
+
+def get_config(arg=None):
+  c = default_data_config()
+  c.max_agents = 128
+  c.max_map_tokens = 4096
+  c.max_edge_points = 32768
+  c.max_lane_points = 32768
+  c.max_signal_lanes = 64
+  root = arg or "/data/womd/uncompressed/scenario"
+  for split in ("training", "validation", "testing"):
+    c.inputs[split] = os.path.join(root, split)
+  return c

@@ -1,0 +1,1 @@
+"""Data layer: WOMD TFRecord I/O, scenario parsing, the preprocessed cache and the loader."""

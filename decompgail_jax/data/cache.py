@@ -1,0 +1,154 @@
+"""The preprocessed cache on disk: `Scene` <-> record bytes, ArrayRecord shards, a Grain data source.
+
+Record format (deterministic bytes, no pickle): b"DGSC" | uint32 header length | JSON header
+[[field, dtype, shape], ...] in `Scene` field order | the fields' raw C-order little-endian bytes,
+concatenated. Shards are ArrayRecord files (`*.arrayrecord`, one record per chunk so random
+access reads one record; zstd compresses the padding away).
+"""
+from __future__ import annotations
+
+import dataclasses
+import glob
+import json
+import os
+import struct
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from decompgail_jax.data.scene import Scene
+from decompgail_jax.errors import UserError
+
+MAGIC = b"DGSC"
+SHARD_SUFFIX = ".arrayrecord"
+DEFAULT_WRITER_OPTIONS = "group_size:1,zstd:3"
+_FIELDS = tuple(f.name for f in dataclasses.fields(Scene))
+
+
+def encode_scene(scene: Scene) -> bytes:
+  """Serialises one unbatched numpy `Scene` (every field an array) to record bytes."""
+  header, bufs = [], []
+  for name in _FIELDS:
+    a = np.asarray(getattr(scene, name))
+    if a.dtype.byteorder == ">":
+      a = a.astype(a.dtype.newbyteorder("<"))
+    header.append([name, a.dtype.str, list(a.shape)])
+    bufs.append(a.tobytes(order="C"))
+  h = json.dumps(header, separators=(",", ":")).encode()
+  return b"".join([MAGIC, struct.pack("<I", len(h)), h] + bufs)
+
+
+def decode_scene(data: bytes, source: str = "<record>") -> Scene:
+  """Record bytes -> `Scene` of numpy arrays (read-only views into `data`)."""
+  data = memoryview(data)
+  if bytes(data[:4]) != MAGIC or len(data) < 8:
+    raise UserError(f"{source}: not a decompgail_jax scene record (bad magic)")
+  (hlen,) = struct.unpack("<I", data[4:8])
+  try:
+    header = json.loads(bytes(data[8:8 + hlen]))
+  except ValueError:
+    raise UserError(f"{source}: scene record has a corrupt header") from None
+  out, off = {}, 8 + hlen
+  for name, dtype, shape in header:
+    dt = np.dtype(dtype)
+    n = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    if off + n > len(data):
+      raise UserError(f"{source}: scene record is truncated in field {name}")
+    out[name] = np.frombuffer(data[off:off + n], dt).reshape(tuple(shape))
+    off += n
+  missing = [f for f in _FIELDS if f not in out]
+  if missing:
+    raise UserError(f"{source}: scene record lacks field {missing[0]}")
+  return Scene.from_dict(out)
+
+
+def shard_temp_path(path: str) -> str:
+  """The temporary name a shard is written under before its rename (`.NAME.tmp-PID`, same folder)."""
+  d, base = os.path.split(os.path.abspath(path))
+  return os.path.join(d, f".{base}.tmp-{os.getpid()}")
+
+
+def write_shard(path: str, records: Iterable[bytes], options: str = DEFAULT_WRITER_OPTIONS) -> int:
+  """Streams record bytes into an ArrayRecord file atomically (temp name + rename); returns the count."""
+  from array_record.python import array_record_module
+
+  tmp = shard_temp_path(path)
+  n = 0
+  w = array_record_module.ArrayRecordWriter(tmp, options)
+  try:
+    for r in records:
+      w.write(r)
+      n += 1
+  except BaseException:
+    w.close()
+    os.remove(tmp)
+    raise
+  w.close()
+  with open(tmp, "rb+") as f:
+    os.fsync(f.fileno())
+  os.replace(tmp, path)
+  return n
+
+
+def read_shard(path: str) -> list[bytes]:
+  """All record bytes of one ArrayRecord shard, in order."""
+  from array_record.python import array_record_module
+
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"{path}: no such shard")
+  r = array_record_module.ArrayRecordReader(path)
+  try:
+    return list(r.read_all())
+  finally:
+    r.close()
+
+
+def shard_paths(cache_dir_or_paths: str | Sequence[str]) -> list[str]:
+  """The shard files of a cache folder (sorted, from its manifest when there is one), or the given list."""
+  if not isinstance(cache_dir_or_paths, (str, os.PathLike)):
+    paths = [os.fspath(p) for p in cache_dir_or_paths]
+  elif os.path.isdir(cache_dir_or_paths):
+    d = os.fspath(cache_dir_or_paths)
+    man = os.path.join(d, "manifest.json")
+    if os.path.isfile(man):
+      with open(man) as f:
+        shards = json.load(f).get("shards", [])
+      paths = [os.path.join(d, s["output"]) for s in shards if s.get("done") and s.get("scenarios", 0) > 0]
+    else:
+      paths = sorted(glob.glob(os.path.join(d, "*" + SHARD_SUFFIX)))
+  else:
+    paths = sorted(glob.glob(os.fspath(cache_dir_or_paths)))
+  if not paths:
+    raise UserError(f"{cache_dir_or_paths}: no {SHARD_SUFFIX} shards found")
+  for p in paths:
+    if not os.path.isfile(p):
+      raise FileNotFoundError(f"{p}: no such shard")
+  return paths
+
+
+class SceneDataSource:
+  """A grain random-access data source (the `RandomAccessDataSource` protocol: `len`, `src[i]`) of
+  the scenes of ArrayRecord shards: `src[i] -> Scene` (numpy).
+
+  Record i is the i-th record of the shards concatenated in the given order. Picklable (grain
+  worker processes reopen the files).
+  """
+
+  def __init__(self, cache_dir_or_paths: str | Sequence[str]):
+    import grain.python as grain  # lazy: preprocessing workers do not need grain
+
+    self._paths = shard_paths(cache_dir_or_paths)
+    self._src = grain.ArrayRecordDataSource(self._paths)
+
+  @property
+  def paths(self) -> list[str]:
+    return list(self._paths)
+
+  def __len__(self) -> int:
+    return len(self._src)
+
+  def __getitem__(self, index) -> Scene:
+    return decode_scene(self._src[index], source=f"cache record {int(index)}")
+
+  def __repr__(self) -> str:
+    return f"SceneDataSource({len(self._paths)} shards, {len(self)} scenes)"

@@ -1,0 +1,695 @@
+"""Agent behaviour of the synthetic world: vectorised numpy over agents, stepped at 10 Hz.
+
+Drivers (vehicles and cyclists) live in Frenet coordinates on their route through the lane graph:
+lane (= route[:, 0]), arc length s, lateral offset d and heading relative to the lane psi. The route
+is re-anchored on every lane change so route[:, 0] is always the current lane and cum[:, k] is the
+arc length from the current lane's start to the start of route lane k.
+
+Longitudinal: IDM with per-driver parameters against the nearest of: the leader on the route (lanes
+sorted by (lane, s); lane-changers also occupy their previous lane), a diverging junction neighbour,
+a red / amber-stop line, an unreleased stop sign, a conflicting vehicle that has the right of way
+(junction conflict zones with gap acceptance), a pedestrian in the path. Curve speeds are
+anticipated. Lateral: a pure-pursuit law on the Frenet offset with rate-limited relative heading
+(kinematic: no turning in place), so lane changes (MOBIL) are smooth. Small OU noise on
+acceleration and on the lateral target gives human jitter. Pedestrians walk along sidewalk paths or
+cross at crosswalks on walk phases, yielding to anything just ahead of them.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from decompgail_jax.data.synthetic import geometry as geo
+from decompgail_jax.data.synthetic import roads
+from decompgail_jax.data.synthetic import signals as sig
+
+DT = 0.1
+ROUTE = 6  # lanes kept ahead in a route
+KIND_DRIVER, KIND_PARKED, KIND_PED, KIND_STATIC = 0, 1, 2, 3
+TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST, TYPE_OTHER = 1, 2, 3, 4
+MAX_TRACKS = 128
+_INF = 1e9
+
+
+@dataclasses.dataclass(frozen=True)
+class Trajectories:
+  """Logged agent states in the local frame (A agents, T recorded steps).
+
+  Attributes:
+    x, y, heading, vx, vy: f64 [A, T] (zeros where invalid); valid: bool [A, T].
+    length, width, height: f64 [A]; object_type: i32 [A] (proto Track.ObjectType); kind: i32 [A] (KIND_*).
+  """
+  x: np.ndarray
+  y: np.ndarray
+  heading: np.ndarray
+  vx: np.ndarray
+  vy: np.ndarray
+  valid: np.ndarray
+  length: np.ndarray
+  width: np.ndarray
+  height: np.ndarray
+  object_type: np.ndarray
+  kind: np.ndarray
+
+
+class _Paths:
+  """Uniformly sampled polylines stored flat (like LaneTable) for interpolated poses."""
+
+  def __init__(self, polylines):
+    self.count = np.array([len(p) for p in polylines], np.int64)
+    self.start = np.concatenate([[0], np.cumsum(self.count)[:-1]]).astype(np.int64)
+    self.pts = np.concatenate(polylines) if polylines else np.zeros((0, 2))
+    self.hdg = np.concatenate([geo.headings(p) for p in polylines]) if polylines else np.zeros(0)
+    self.length = np.array([geo.arc_length(p)[-1] for p in polylines])
+    self.ds = self.length / np.maximum(self.count - 1, 1)
+
+
+def _pose(tab, idx, s):
+  """(x, y, heading) at arc length s on polylines idx of a LaneTable / _Paths (s clamped)."""
+  u = np.clip(s / tab.ds[idx], 0.0, tab.count[idx] - 1.000001)
+  i = u.astype(np.int64)
+  f = u - i
+  k = tab.start[idx] + i
+  p0, p1 = tab.pts[k], tab.pts[k + 1]
+  x = p0[:, 0] + f * (p1[:, 0] - p0[:, 0])
+  y = p0[:, 1] + f * (p1[:, 1] - p0[:, 1])
+  h = tab.hdg[k] + f * (tab.hdg[k + 1] - tab.hdg[k])
+  return x, y, h
+
+
+def _vehicle_dims(rng, n):
+  r = rng.random(n)
+  L = np.where(r < 0.76, rng.uniform(4.2, 5.1, n), np.where(r < 0.96, rng.uniform(4.8, 5.8, n), rng.uniform(7.0, 11.0, n)))
+  W = np.where(r < 0.76, rng.uniform(1.8, 2.0, n), np.where(r < 0.96, rng.uniform(1.95, 2.15, n), rng.uniform(2.4, 2.6, n)))
+  H = np.where(r < 0.76, rng.uniform(1.4, 1.7, n), np.where(r < 0.96, rng.uniform(1.7, 2.1, n), rng.uniform(2.9, 3.5, n)))
+  return L, W, H
+
+
+class _Drivers:
+  """Mutable driver state (N drivers, including a pool that enters later)."""
+
+  def __init__(self, lanes: roads.LaneTable, rng, lane, s, typ, n_pool):
+    n0 = len(lane)
+    N = n0 + n_pool
+    self.N, self.lanes, self.rng = N, lanes, rng
+    self.typ = np.concatenate([typ, np.full(n_pool, TYPE_VEHICLE)]).astype(np.int32)
+    cyc = self.typ == TYPE_CYCLIST
+    L, W, H = _vehicle_dims(rng, N)
+    self.length = np.where(cyc, rng.uniform(1.7, 1.9, N), L)
+    self.width = np.where(cyc, rng.uniform(0.6, 0.8, N), W)
+    self.height = np.where(cyc, rng.uniform(1.6, 1.8, N), H)
+    big = self.length > 6.5
+    # IDM and decision parameters drawn per driver.
+    self.v0f = np.clip(rng.normal(1.02, 0.08, N), 0.85, 1.18)
+    self.v_bike = rng.uniform(3.5, 6.5, N)
+    self.T = rng.uniform(1.0, 1.8, N)
+    self.s0 = rng.uniform(1.8, 3.0, N)
+    self.amax = np.where(big, rng.uniform(0.7, 1.0, N), rng.uniform(1.0, 1.9, N))
+    self.b = rng.uniform(1.5, 2.5, N)
+    self.alat = rng.uniform(0.85, 1.15, N)
+    self.tgap = rng.uniform(3.5, 5.5, N)
+    self.bdil = rng.uniform(2.5, 4.0, N)
+    self.stop_need = rng.integers(6, 16, N)
+    self.lc_thr = rng.uniform(0.2, 0.6, N)
+    self.noise_s = rng.uniform(0.05, 0.2, N)
+    # Dynamic state.
+    self.route = -np.ones((N, ROUTE), np.int64)
+    self.cum = np.full((N, ROUTE), _INF)
+    self.s = np.zeros(N)
+    self.s[:n0] = s
+    self.d = rng.normal(0.0, 0.12, N)
+    self.psi = np.zeros(N)
+    self.v = np.zeros(N)
+    self.a = np.zeros(N)
+    self.active = np.zeros(N, bool)
+    self.active[:n0] = True
+    self.born = self.active.copy()
+    self.amber_dec = np.zeros(N, bool)
+    self.amber_go = np.zeros(N, bool)
+    self.c_prev = -np.ones(N, np.int64)
+    self.released = np.zeros(N, bool)
+    self.stop_cnt = np.zeros(N, np.int64)
+    self.commit_t = np.zeros(N)
+    self.chg = np.zeros(N, bool)
+    self.prev_lane = np.zeros(N, np.int64)
+    self.cool = rng.integers(0, 40, N)
+    self.noise = np.zeros(N)
+    self.wander = self.d.copy()
+    self.is_car = (self.typ == TYPE_VEHICLE).astype(np.float64)
+    for i in range(n0):
+      self.set_route(i, int(lane[i]))
+
+  def walk(self, lane: int, k: int, cyclist: bool) -> list[int]:
+    L = self.lanes
+    out = [lane]
+    while len(out) < k:
+      ex, w = L.exits[out[-1]], L.exit_w[out[-1]].copy()
+      ok = ex >= 0
+      if cyclist and (ok & (L.turn[np.maximum(ex, 0)] != roads.TURN_LEFT)).any():
+        ok &= L.turn[np.maximum(ex, 0)] != roads.TURN_LEFT
+      if not ok.any():
+        break
+      w = np.where(ok, w, 0.0)
+      j = int(np.searchsorted(np.cumsum(w), self.rng.random() * w.sum(), side="right"))
+      out.append(int(ex[min(j, len(ex) - 1)]))
+    return out
+
+  def set_route(self, i: int, lane: int):
+    r = self.walk(lane, ROUTE, self.typ[i] == TYPE_CYCLIST)
+    self.route[i] = -1
+    self.route[i, :len(r)] = r
+    self.cum[i] = _INF
+    self.cum[i, :len(r)] = np.concatenate([[0.0], np.cumsum(self.lanes.length[r[:-1]])])
+
+  def advance(self, i: int):
+    """Moves driver i to the next lane of its route (s already reduced by the old lane's length)."""
+    old = self.route[i, 0]
+    self.route[i, :-1] = self.route[i, 1:]
+    self.route[i, -1] = -1
+    self.cum[i, :-1] = self.cum[i, 1:] - self.lanes.length[old]
+    self.cum[i, -1] = _INF
+    valid = self.route[i] >= 0
+    n = int(valid.sum())
+    if n >= 2 and n < ROUTE:
+      ext = self.walk(int(self.route[i, n - 1]), 2, self.typ[i] == TYPE_CYCLIST)
+      if len(ext) == 2:
+        self.route[i, n] = ext[1]
+        self.cum[i, n] = self.cum[i, n - 1] + self.lanes.length[ext[0]]
+
+
+def _idm_term(v, gap, dv, s0, T, amax, b):
+  s_star = s0 + np.maximum(0.0, v * T + v * dv / (2.0 * np.sqrt(amax * b)))
+  return (s_star / np.maximum(gap, 0.05)) ** 2
+
+
+def _spawn_drivers(net: roads.Network, rng, mean_gap: float, budget: int):
+  L = net.lanes
+  lane, s, typ = [], [], []
+  cyc_p = rng.choice([0.0, 0.03, 0.08], p=[0.5, 0.35, 0.15])
+  for l in rng.permutation(L.num_lanes):
+    if L.junction[l]:
+      continue
+    bike = bool(L.bike[l])
+    if bike and rng.random() < 0.5:
+      continue
+    rightmost = L.right_nb[l] < 0 and L.lane_type[l] == roads.LANE_SURFACE
+    pos = L.length[l] - rng.uniform(3.0, 20.0)
+    gap = mean_gap * (4.0 if bike else 1.0)
+    while pos > 3.0 and len(lane) < budget:
+      lane.append(l)
+      s.append(pos)
+      cyc = bike or (rightmost and rng.random() < cyc_p)
+      typ.append(TYPE_CYCLIST if cyc else TYPE_VEHICLE)
+      pos -= 5.0 + 2.5 + rng.exponential(gap) + (6.0 if rng.random() < 0.04 else 0.0)
+  return np.asarray(lane, np.int64), np.asarray(s), np.asarray(typ, np.int32)
+
+
+class _Peds:
+  """Pedestrian state on a path store: walkers, standers and crossers."""
+
+  def __init__(self, net: roads.Network, rng, n_walk: int, n_stand: int, n_cross: int):
+    polys, self.path_cw = [], []
+    for sw in net.sidewalks:
+      if len(sw) >= 4:
+        polys += [sw, sw[::-1].copy()]
+        self.path_cw += [-1, -1]
+    n_side = len(polys)
+    for pts, k in net.crossings:
+      polys.append(pts)
+      self.path_cw.append(k)
+    self.paths = _Paths(polys)
+    self.path_cw = np.asarray(self.path_cw, np.int64)
+    path, s, v_des, wait, lat = [], [], [], [], []
+    if n_side:
+      for _ in range(n_walk + n_stand):
+        p = int(rng.integers(n_side))
+        path.append(p)
+        s.append(rng.uniform(2.0, max(self.paths.length[p] - 2.0, 2.5)))
+        v_des.append(rng.uniform(1.0, 1.7) if len(path) <= n_walk else 0.0)
+        wait.append(False)
+        lat.append(rng.uniform(0.2, 0.9) * (-1.0 if len(path) <= n_walk else rng.choice([-1.0, 1.0])))
+    for _ in range(n_cross if len(polys) > n_side else 0):
+      p = int(rng.integers(n_side, len(polys)))
+      path.append(p)
+      mid = rng.random() < 0.3
+      s.append(rng.uniform(0.0, self.paths.length[p] * 0.6) if mid else rng.uniform(0.0, 0.6))
+      v_des.append(rng.uniform(1.1, 1.7))
+      wait.append(not mid)
+      lat.append(rng.uniform(-0.8, 0.8))
+    self.P = len(path)
+    self.path = np.asarray(path, np.int64)
+    self.s = np.asarray(s, np.float64)
+    self.v_des = np.asarray(v_des, np.float64)
+    self.v = np.where(np.asarray(wait, bool), 0.0, self.v_des)
+    self.wait = np.asarray(wait, bool)
+    self.lat = np.asarray(lat, np.float64)
+    self.crosser = self.path_cw[self.path] >= 0 if self.P else np.zeros(0, bool)
+    self.active = np.ones(self.P, bool)
+    self.length = rng.uniform(0.5, 1.0, self.P)
+    self.width = rng.uniform(0.5, 0.9, self.P)
+    self.height = rng.uniform(1.5, 1.9, self.P)
+    self.heading = None
+    self.stand_h = rng.uniform(-np.pi, np.pi, self.P)
+
+  def pose(self):
+    x, y, h = _pose(self.paths, self.path, self.s)
+    self.x, self.y, self.h = x - np.sin(h) * self.lat, y + np.cos(h) * self.lat, h
+    return self.x, self.y, h
+
+
+def simulate(net: roads.Network, plan: sig.SignalPlan | None, rng: np.random.Generator, num_steps: int = 91,
+             warmup: int = 20) -> Trajectories:
+  """Runs the world for warmup + num_steps steps at 10 Hz and returns the last num_steps."""
+  L = net.lanes
+  T_sim = warmup + num_steps
+  times = (np.arange(T_sim) - warmup) * DT
+  if plan is not None and len(net.controlled):
+    sig_states = sig.lane_states(plan, times)
+  else:
+    sig_states = np.zeros((T_sim, 1), np.int32)
+  walk = sig.walk_allowed(plan, net.crosswalk_group, times) if len(net.crosswalks) else np.zeros((T_sim, 0), bool)
+
+  # Populations (the budget keeps every scene within WOMD's 128 tracks).
+  density = rng.choice(3, p=[0.3, 0.45, 0.25])
+  mean_gap = [rng.uniform(35, 70), rng.uniform(14, 35), rng.uniform(5, 14)][density]
+  parked = net.parking[:max(0, min(len(net.parking), int(rng.integers(8, 40))))]
+  if len(parked) > 30:
+    parked = parked[rng.permutation(len(parked))[:30]]
+  statics = net.static_spots[:6]
+  ped_scale = rng.choice([0.0, 0.5, 1.0, 2.0], p=[0.2, 0.35, 0.3, 0.15])
+  n_walk = int(rng.poisson(4 * ped_scale)) if net.sidewalks else 0
+  n_stand = int(rng.poisson(2 * ped_scale)) if net.sidewalks else 0
+  n_cross = int(rng.poisson(3 * ped_scale)) if net.crossings else 0
+  n_ped = min(n_walk + n_stand + n_cross, 30)
+  n_pool = int(min(16, max(0, len(net.sources)) * 3))
+  budget = max(4, MAX_TRACKS - len(parked) - len(statics) - n_ped - n_pool)
+  lane0, s0, typ0 = _spawn_drivers(net, rng, mean_gap, min(budget, 90))
+  D = _Drivers(L, rng, lane0, s0, typ0, n_pool)
+  P = _Peds(net, rng, min(n_walk, 30), min(n_stand, 30 - min(n_walk, 30)), max(0, n_ped - n_walk - n_stand))
+  N = D.N
+  rate = rng.uniform(0.05, 0.35) * (3 - density) / 2 + 0.05
+  _update_pose(D, L)
+  if P.P:
+    P.pose()
+
+  rec = {k: np.zeros((N + P.P, num_steps)) for k in ("x", "y", "h", "v", "vh")}
+  rec_valid = np.zeros((N + P.P, num_steps), bool)
+  idsN = np.arange(N)
+  first = True
+  for t in range(T_sim):
+    st_row = sig_states[t]
+    _step_drivers(D, L, st_row, t, P, first, rng)
+    first = False
+    if t % 5 == 0:
+      _mobil(D, L)
+      _enter(D, L, net.sources, rng, rate)
+    _step_peds(P, D, walk[t], rng)
+    if t >= warmup:
+      k = t - warmup
+      rec["x"][:N, k] = D.x
+      rec["y"][:N, k] = D.y
+      rec["h"][:N, k] = D.h
+      rec["v"][:N, k] = D.v
+      rec_valid[:N, k] = D.active
+      if P.P:
+        rec["x"][N:, k] = P.x
+        rec["y"][N:, k] = P.y
+        rec["h"][N:, k] = P.heading
+        rec["v"][N:, k] = P.v
+        rec_valid[N:, k] = P.active
+  del idsN
+  # Assemble: drivers, pedestrians, parked vehicles, static objects.
+  K, Q = len(parked), len(statics)
+  pL, pW, pH = _vehicle_dims(rng, K)
+  pL = np.minimum(pL, 5.6)
+  pW = np.minimum(pW, 2.1)
+  A = N + P.P + K + Q
+  x = np.zeros((A, num_steps))
+  y = np.zeros((A, num_steps))
+  hd = np.zeros((A, num_steps))
+  valid = np.zeros((A, num_steps), bool)
+  n1 = N + P.P
+  x[:n1], y[:n1], hd[:n1], valid[:n1] = rec["x"], rec["y"], rec["h"], rec_valid
+  stat = np.concatenate([parked, statics]) if K + Q else np.zeros((0, 3))
+  x[n1:] = stat[:, 0:1]
+  y[n1:] = stat[:, 1:2]
+  hd[n1:] = stat[:, 2:3]
+  valid[n1:] = True
+  speed = np.zeros((A, num_steps))
+  speed[:n1] = rec["v"]
+  hd = (hd + np.pi) % (2 * np.pi) - np.pi
+  vx, vy = speed * np.cos(hd), speed * np.sin(hd)
+  length = np.concatenate([D.length, P.length, pL, rng.uniform(0.4, 1.0, Q)])
+  width = np.concatenate([D.width, P.width, pW, rng.uniform(0.4, 1.0, Q)])
+  height = np.concatenate([D.height, P.height, pH, rng.uniform(0.8, 1.5, Q)])
+  otype = np.concatenate([D.typ, np.full(P.P, TYPE_PEDESTRIAN), np.full(K, TYPE_VEHICLE),
+                          np.full(Q, TYPE_OTHER)]).astype(np.int32)
+  kind = np.concatenate([np.full(N, KIND_DRIVER), np.full(P.P, KIND_PED), np.full(K, KIND_PARKED),
+                         np.full(Q, KIND_STATIC)]).astype(np.int32)
+  z = ~valid
+  for arr in (x, y, hd, vx, vy):
+    arr[z] = 0.0
+  return Trajectories(x=x, y=y, heading=hd, vx=vx, vy=vy, valid=valid, length=length, width=width, height=height,
+                      object_type=otype, kind=kind)
+
+
+def _route_pose(D: _Drivers, L: roads.LaneTable, idx: np.ndarray, ahead: float):
+  """(x, y) of the point `ahead` metres further along the routes of drivers idx (two lane hops at most)."""
+  lane = np.maximum(D.route[idx, 0], 0)
+  s = D.s[idx] + ahead
+  for k in (1, 2):
+    nxt = D.route[idx, k]
+    over = (s > L.length[lane]) & (nxt >= 0)
+    s = np.where(over, s - L.length[lane], s)
+    lane = np.where(over, nxt, lane)
+  x, y, _ = _pose(L, lane, s)
+  return x, y
+
+
+def _update_pose(D: _Drivers, L: roads.LaneTable):
+  x, y, h = _pose(L, np.maximum(D.route[:, 0], 0), D.s)
+  D.x, D.y = x - np.sin(h) * D.d, y + np.cos(h) * D.d
+  D.h = h + D.psi
+
+
+def _step_drivers(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds, first: bool, rng):
+  N = D.N
+  act = D.active
+  lane = np.maximum(D.route[:, 0], 0)
+  s, v = D.s, D.v
+  half = D.length / 2
+
+  # --- Leaders on the route: entries sorted by (lane, s); lane-changers also occupy their old lane.
+  ids = np.nonzero(act)[0]
+  gid = np.nonzero(act & D.chg)[0]
+  ent_id = np.concatenate([ids, gid])
+  ent_lane = np.concatenate([lane[ids], D.prev_lane[gid]])
+  ent_s = np.concatenate([s[ids], s[gid] * L.length[D.prev_lane[gid]] / L.length[lane[gid]]])
+  key = ent_lane * 1.0e5 + ent_s
+  order = np.argsort(key, kind="stable")
+  sl, ss, sid = ent_lane[order], ent_s[order], ent_id[order]
+  ne = len(order)
+  rank = np.empty(ne, np.int64)
+  rank[order] = np.arange(ne)
+  gap_l = np.full(N, _INF)
+  v_l = np.zeros(N)
+  if ne:
+    r = rank[:len(ids)] + 1
+    rc = np.minimum(r, ne - 1)
+    same = (r < ne) & (sl[rc] == lane[ids])
+    gap_l[ids] = np.where(same, ss[rc] - s[ids], _INF)
+    lead = np.where(same, sid[rc], 0)
+    first_s = np.full(L.num_lanes, _INF)
+    first_id = np.zeros(L.num_lanes, np.int64)
+    fp = np.flatnonzero(np.concatenate([[True], sl[1:] != sl[:-1]]))
+    first_s[sl[fp]] = ss[fp]
+    first_id[sl[fp]] = sid[fp]
+    rt = D.route[ids, 1:4]
+    fs = np.where(rt >= 0, first_s[np.maximum(rt, 0)], _INF)
+    dist = D.cum[ids, 1:4] + fs - s[ids][:, None]
+    has = dist < _INF / 2
+    kk = np.argmax(has, 1)
+    dk = dist[np.arange(len(ids)), kk]
+    lk = first_id[np.maximum(rt[np.arange(len(ids)), kk], 0)]
+    use_next = ~same & has.any(1)
+    gap_l[ids] = np.where(use_next, dk, gap_l[ids])
+    lead = np.where(use_next, lk, lead)
+    ok = same | use_next
+    gap_l[ids] = np.where(ok, gap_l[ids] - half[ids] - half[lead], _INF)
+    v_l[ids] = np.where(ok, v[lead], 0.0)
+  D._sorted = (sl, ss, sid)
+
+  # --- Next junction lane and the distance to its start.
+  rj = L.junction[np.maximum(D.route, 0)] & (D.route >= 0)
+  kj = np.argmax(rj, 1)
+  c = np.where(rj.any(1), D.route[np.arange(N), kj], -1)
+  Dj = D.cum[np.arange(N), kj] - s
+  c = np.where((Dj < 70.0) & act, c, -1)
+  cc = np.maximum(c, 0)
+  newc = c != D.c_prev
+  D.released &= ~newc
+  D.stop_cnt[newc] = 0
+  D.c_prev = c.copy()
+
+  # --- Desired speed: lane speed limits and anticipated curve caps along the route.
+  rlanes = np.maximum(D.route, 0)
+  cap = np.where(D.route >= 0, np.minimum(L.v_cap[rlanes] * np.sqrt(D.alat[:, None]),
+                                          L.speed_mph[rlanes] * 0.44704 * D.v0f[:, None]), _INF)
+  cap[D.typ == TYPE_CYCLIST] = np.minimum(cap[D.typ == TYPE_CYCLIST], D.v_bike[D.typ == TYPE_CYCLIST, None])
+  dist_k = np.maximum(D.cum - s[:, None], 0.0)
+  dist_k[:, 0] = 0.0
+  v0 = np.sqrt(cap ** 2 + 2.0 * D.b[:, None] * dist_k).min(1)
+  v0 = np.minimum(np.maximum(v0, 0.5), 33.0)
+
+  # --- Stop lines: signals (with the amber dilemma) and stop signs.
+  gline = Dj - half - 1.0
+  col = L.signal_col[cc]
+  has_sig = (c >= 0) & (col >= 0)
+  st = np.where(has_sig, st_row[np.maximum(col, 0)], 0)
+  red = (st == sig.STOP) | (st == sig.ARROW_STOP)
+  amber = (st == sig.CAUTION) | (st == sig.ARROW_CAUTION)
+  new_amber = amber & ~D.amber_dec
+  D.amber_go = np.where(new_amber, v * v / (2.0 * np.maximum(gline, 0.1)) > D.bdil, D.amber_go & amber)
+  D.amber_dec = amber
+  before = gline > -0.6
+  stop_sig = has_sig & before & (red | (amber & ~D.amber_go))
+  stop_ctrl = (c >= 0) & L.stop_ctrl[cc] & before & ~D.released
+  at_line = stop_ctrl & (gline < 3.0) & (v < 0.3)
+  D.stop_cnt = np.where(at_line, D.stop_cnt + 1, D.stop_cnt)
+  rel = stop_ctrl & (D.stop_cnt >= D.stop_need)
+  D.released |= rel
+  D.commit_t = np.where(rel, float(t), D.commit_t)
+  stop_ctrl &= ~rel
+  gap_o = np.where(stop_sig | stop_ctrl, np.maximum(gline, 0.0) + D.s0, _INF)
+
+  # --- Junction conflicts among drivers near a junction.
+  committed = np.where(has_sig, (st == sig.GO) | (st == sig.ARROW_GO) | (amber & D.amber_go) | ~before,
+                       np.where(L.stop_ctrl[cc], D.released | ~before, True)) & (c >= 0)
+  near = np.nonzero((c >= 0) & (Dj < 45.0))[0]
+  gap_div = np.full(N, _INF)
+  v_div = np.zeros(N)
+  if len(near) > 1:
+    ci, Di, hi, vi = c[near], Dj[near], half[near], v[near]
+    flat = (ci[:, None] * L.num_lanes + ci[None, :]).ravel()
+    shp = (len(ci), len(ci))
+    ct = L.conflict.ravel()[flat].reshape(shp)
+    zi_in = L.zin.ravel()[flat].reshape(shp)
+    zi_out = L.zout.ravel()[flat].reshape(shp)
+    front_i = Di[:, None] + zi_in - hi[:, None]
+    front_j = front_i.T
+    occ_j = (front_j < 0.0) & (Di[None, :] + zi_out.T + hi[None, :] > 0.0)
+    pr = L.prio[ci]
+    ctm = D.commit_t[near]
+    ii = near
+    prio_j = (pr[None, :] > pr[:, None]) | ((pr[None, :] == pr[:, None]) & (
+        (ctm[None, :] < ctm[:, None]) | ((ctm[None, :] == ctm[:, None]) & (ii[None, :] < ii[:, None]))))
+    tj = np.maximum(front_j, 0.0) / np.maximum(vi[None, :], 1.0)
+    yld = (ct == roads.CONFLICT_CROSS) & (front_i >= 0.0) & (
+        occ_j | (committed[near][None, :] & prio_j & (tj < D.tgap[near][:, None])))
+    gy = np.where(yld, front_i - 0.5, _INF).min(1)
+    gap_o[near] = np.minimum(gap_o[near], np.maximum(gy, 0.0) + D.s0[near])
+    dd = Di[:, None] - Di[None, :]
+    div = (ct == roads.CONFLICT_DIVERGE) & (Di[None, :] <= 0.0) & (-Di[None, :] - hi[None, :] < zi_out.T) & (dd > 0)
+    gd = np.where(div, dd - hi[:, None] - hi[None, :], _INF)
+    jd = np.argmin(gd, 1)
+    gap_div[near] = gd[np.arange(len(near)), jd]
+    v_div[near] = vi[jd]
+  use_div = gap_div < gap_l
+  gap_l = np.where(use_div, gap_div, gap_l)
+  v_l = np.where(use_div, v_div, v_l)
+
+  # --- Pedestrians in the path ahead (two route segments).
+  px, py = P.x, P.y
+  pa = P.active
+  close = np.zeros(N, bool)
+  if P.P and pa.any():
+    close = act & (((D.x[:, None] - px[None, pa]) ** 2 + (D.y[:, None] - py[None, pa]) ** 2).min(1) < 20.0 ** 2)
+  if close.any():
+    cl = np.nonzero(close)[0]
+    nc = len(cl)
+    best = np.full(nc, _INF)
+    xa, ya, base = D.x[cl], D.y[cl], np.zeros(nc)
+    for ahead in (7.0, 16.0):
+      xb, yb = _route_pose(D, L, cl, ahead)
+      sx, sy = xb - xa, yb - ya
+      sl2 = np.maximum(sx * sx + sy * sy, 1e-6)
+      rx, ry = px[None, :] - xa[:, None], py[None, :] - ya[:, None]
+      tt = (rx * sx[:, None] + ry * sy[:, None]) / sl2[:, None]
+      lat = np.abs(rx * sy[:, None] - ry * sx[:, None]) / np.sqrt(sl2)[:, None]
+      hit = pa[None, :] & (tt > 0.0) & (tt <= 1.0) & (lat < D.width[cl, None] / 2 + 1.2)
+      along = base[:, None] + tt * np.sqrt(sl2)[:, None]
+      best = np.minimum(best, np.where(hit, along, _INF).min(1))
+      xa, ya, base = xb, yb, base + np.sqrt(sl2)
+    gap_o[cl] = np.minimum(gap_o[cl], np.where(best < _INF, np.maximum(best - half[cl] - 1.5, 0.0) + D.s0[cl], _INF))
+
+  # --- IDM.
+  z_l = _idm_term(v, gap_l, v - v_l, D.s0, D.T, D.amax, D.b)
+  z_o = _idm_term(v, gap_o, v, D.s0, D.T, D.amax, D.b)
+  acc = D.amax * (1.0 - (v / v0) ** 4 - np.maximum(z_l, z_o))
+  if first:
+    # Start in a steady state: speeds consistent with the gap ahead and the stop lines.
+    g = np.minimum(gap_l, gap_o)
+    v_eq = np.clip(np.minimum((g - D.s0) / D.T, np.sqrt(2.0 * 1.5 * np.maximum(g - D.s0, 0.0))), 0.0, None)
+    D.v = np.minimum(v0 * rng.uniform(0.85, 1.0, N), v_eq)
+    D.v[D.v < 0.5] = 0.0
+    v = D.v
+    acc = np.zeros(N)
+  D.noise += -D.noise * DT / 1.5 + D.noise_s * math.sqrt(DT) * 1.2 * rng.standard_normal(N)
+  acc = acc + np.where(v > 1.0, D.noise, 0.0)
+  acc = np.minimum(np.maximum(acc, np.maximum(D.a - 1.2, -7.0)), np.minimum(D.a + 0.45, D.amax * 1.2))
+  v_new = np.maximum(v + acc * DT, 0.0)
+  acc = (v_new - v) / DT
+  ds = 0.5 * (v + v_new) * DT
+  D.v, D.a = v_new, acc
+
+  # --- Lateral pure pursuit on the Frenet offset; the relative heading turns kinematically.
+  D.wander += -D.wander * DT / 4.0 + 0.05 * math.sqrt(DT) * rng.standard_normal(N)
+  target = np.minimum(np.maximum(D.wander, -0.3), 0.3) * D.is_car
+  look = np.minimum(np.maximum(2.2 * v_new, 8.0), 38.0)
+  psi_des = np.arctan2(target - D.d, look)
+  dmax = np.minimum(0.035, DT * v_new * 0.18)
+  D.psi = D.psi + np.minimum(np.maximum(psi_des - D.psi, -dmax), dmax)
+  D.d = D.d + ds * np.sin(D.psi)
+  D.s = D.s + ds * np.cos(D.psi)
+  D.chg &= np.abs(D.d) > 0.6
+  D.cool -= 1
+
+  # --- Lane transitions along the route; a route that ends leaves the scene.
+  for _ in range(2):
+    over = np.nonzero(act & (D.s > L.length[np.maximum(D.route[:, 0], 0)]))[0]
+    for i in over:
+      if D.route[i, 1] < 0:
+        D.active[i] = False
+        continue
+      D.s[i] -= L.length[D.route[i, 0]]
+      D.advance(i)
+      D.chg[i] = False
+  _update_pose(D, L)
+
+
+def _mobil(D: _Drivers, L: roads.LaneTable):
+  """MOBIL lane changes (every 0.5 s): incentive beyond a threshold, safe for the new follower."""
+  if not hasattr(D, "_sorted"):
+    return
+  sl, ss, sid = D._sorted
+  if len(sl) == 0:
+    return
+  lane = np.maximum(D.route[:, 0], 0)
+  ok = (D.active & ~D.chg & (D.cool <= 0) & (D.typ == TYPE_VEHICLE) & ~L.junction[lane] & ~L.no_change[lane]
+        & (D.s < L.length[lane] - 35.0) & (D.s > 5.0) & (D.v > 2.0))
+  cand = np.nonzero(ok)[0]
+  if len(cand) == 0:
+    return
+  key = sl * 1.0e5 + ss
+  best_gain = np.full(len(cand), -_INF)
+  best_lane = -np.ones(len(cand), np.int64)
+  v, s = D.v, D.s
+  # Current acceleration with the present leader (same-lane / route leader computed this step).
+  for nb_tab, bias in ((L.left_nb, 0.0), (L.right_nb, 0.1)):
+    tgt = nb_tab[lane[cand]]
+    good = (tgt >= 0)
+    tgt_c = np.maximum(tgt, 0)
+    good &= ~L.junction[tgt_c] & ~L.no_change[tgt_c] & ~L.bike[tgt_c]
+    if not good.any():
+      continue
+    s_new = s[cand] * L.length[tgt_c] / L.length[lane[cand]]
+    pos = np.searchsorted(key, tgt_c * 1.0e5 + s_new)
+    pl = np.minimum(pos, len(sl) - 1)
+    pf = np.maximum(pos - 1, 0)
+    has_l = (pos < len(sl)) & (sl[pl] == tgt_c)
+    has_f = (pos > 0) & (sl[pf] == tgt_c)
+    jl, jf = sid[pl], sid[pf]
+    gl = np.where(has_l, ss[pl] - s_new - D.length[cand] / 2 - D.length[jl] / 2, _INF)
+    gf = np.where(has_f, s_new - ss[pf] - D.length[cand] / 2 - D.length[jf] / 2, _INF)
+    ci = cand
+    v0 = np.clip(L.speed_mph[tgt_c] * 0.44704 * D.v0f[ci], 1.0, 33.0)
+    a_new = D.amax[ci] * (1 - (v[ci] / v0) ** 4 - _idm_term(v[ci], gl, v[ci] - np.where(has_l, v[jl], 0.0),
+                                                               D.s0[ci], D.T[ci], D.amax[ci], D.b[ci]))
+    a_old = D.a[ci]
+    af = np.where(has_f, D.amax[jf] * (1 - _idm_term(v[jf], gf, v[jf] - v[ci], D.s0[jf], D.T[jf], D.amax[jf],
+                                                       D.b[jf])), 0.0)
+    safe = good & (gl > 3.0 + 0.3 * v[ci]) & (gf > 4.0 + 0.5 * np.where(has_f, v[jf], 0.0)) & (af > -1.5)
+    gain = a_new - a_old + 0.2 * np.minimum(af, 0.0) + bias
+    take = safe & (gain > D.lc_thr[ci]) & (gain > best_gain)
+    best_gain = np.where(take, gain, best_gain)
+    best_lane = np.where(take, tgt_c, best_lane)
+  for k in np.nonzero(best_lane >= 0)[0]:
+    i, nl = int(cand[k]), int(best_lane[k])
+    ol = int(lane[i])
+    s_new = D.s[i] * L.length[nl] / L.length[ol]
+    xo, yo, ho = _pose(L, np.array([ol]), np.array([D.s[i]]))
+    xn, yn, hn = _pose(L, np.array([nl]), np.array([s_new]))
+    px, py = xo[0] - math.sin(ho[0]) * D.d[i], yo[0] + math.cos(ho[0]) * D.d[i]
+    D.d[i] = -math.sin(hn[0]) * (px - xn[0]) + math.cos(hn[0]) * (py - yn[0])
+    D.psi[i] = D.psi[i] + float(ho[0] - hn[0])
+    D.s[i] = s_new
+    D.prev_lane[i] = ol
+    D.chg[i] = True
+    D.cool[i] = int(D.rng.integers(40, 90))
+    D.set_route(i, nl)
+
+
+def _enter(D: _Drivers, L: roads.LaneTable, sources, rng, rate: float):
+  """New vehicles appear at the upstream ends of source lanes when there is room."""
+  pool = np.nonzero(~D.born)[0]
+  if len(pool) == 0 or len(sources) == 0 or not hasattr(D, "_sorted"):
+    return
+  sl, ss, _ = D._sorted
+  k = 0
+  for l in rng.permutation(sources):
+    if k >= len(pool) or rng.random() > rate * 0.5:
+      continue
+    on = sl == l
+    first = ss[on].min() if on.any() else _INF
+    if first < 22.0:
+      continue
+    i = int(pool[k])
+    k += 1
+    D.set_route(i, int(l))
+    D.s[i] = 0.0
+    gap = first - 10.0
+    v0 = L.speed_mph[l] * 0.44704 * D.v0f[i]
+    D.v[i] = float(min(v0, max(gap - D.s0[i], 0.0) / D.T[i], 33.0)) * float(rng.uniform(0.85, 1.0))
+    D.a[i] = 0.0
+    D.active[i] = True
+    D.born[i] = True
+
+
+def _step_peds(P: _Peds, D: _Drivers, walk_row, rng):
+  if P.P == 0:
+    return
+  x, y, h = P.x, P.y, P.h
+  if P.heading is None:
+    P.heading = np.where(P.v_des > 0, h, P.stand_h)
+  ia = np.nonzero(D.active)[0]
+  vx, vy = D.x[ia], D.y[ia]
+  # Waiting crossers start on a walk phase when no vehicle is close.
+  if P.wait.any():
+    wi = np.nonzero(P.wait & P.active)[0]
+    if len(wi):
+      dmin = np.hypot(x[wi, None] - vx[None, :], y[wi, None] - vy[None, :]).min(1) if len(ia) else np.full(len(wi), _INF)
+      ok = walk_row[P.path_cw[P.path[wi]]] & (dmin > 14.0) & (rng.random(len(wi)) < 0.3)
+      P.wait[wi[ok]] = False
+  # Anything just ahead (vehicles within a wider reach, other pedestrians close) stops a pedestrian.
+  ox = np.concatenate([vx, x[P.active]])
+  oy = np.concatenate([vy, y[P.active]])
+  reach = np.concatenate([np.full(len(ia), 4.0), np.full(int(P.active.sum()), 1.2)])
+  own = np.concatenate([-np.ones(len(ia), np.int64), np.nonzero(P.active)[0]])
+  c, s_ = np.cos(h), np.sin(h)
+  rx, ry = ox[None, :] - x[:, None], oy[None, :] - y[:, None]
+  dx = rx * c[:, None] + ry * s_[:, None]
+  dy = -rx * s_[:, None] + ry * c[:, None]
+  blocked = ((dx > 0.0) & (dx < reach[None, :] + P.v[:, None]) & (np.abs(dy) < 1.0)
+             & (own[None, :] != np.arange(P.P)[:, None])).any(1)
+  v_des = np.where(P.wait | blocked, 0.0, P.v_des)
+  acc = np.clip((v_des - P.v) / 0.5, -2.5, 1.0)
+  v_new = np.maximum(P.v + acc * DT, 0.0)
+  P.s = P.s + 0.5 * (P.v + v_new) * DT
+  P.v = v_new
+  P.active &= P.s < P.paths.length[P.path] - 0.05
+  moving = P.v_des > 0
+  dh = (np.where(moving, h, P.heading) - P.heading + np.pi) % (2 * np.pi) - np.pi
+  P.heading = P.heading + np.minimum(np.maximum(dh, -0.12), 0.12)
+  P.pose()
