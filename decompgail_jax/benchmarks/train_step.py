@@ -1,0 +1,95 @@
+"""`bin/benchmark train_step`: BC train-step throughput (forward, backward, AdamW) per model preset.
+
+  bin/benchmark train_step [--presets nano,tiny] [--agents 32,64,128] [--map-tokens 2048]
+                           [--batch 1] [--steps 5] [--vocab-size 2048]
+
+Builds dummy scenes (straight-line agents, random map pieces) of the given sizes, compiles the
+jitted, donated BC step over all local devices, and times `--steps` steps after one warm-up.
+Prints one line per (preset, agents): scenes/s, tokens/s (agent x token-step inputs), compile
+seconds and peak memory (device `peak_bytes_in_use` where the backend reports it, else the
+process's max RSS).
+"""
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+
+import jax
+import ml_collections
+import numpy as np
+
+from decompgail_jax.data.loader import Batch, stack_scenes
+from decompgail_jax.data.scene import dummy_scene
+from decompgail_jax.models.presets import model_config
+from decompgail_jax.tokens.config import tokens_config
+from decompgail_jax.train import bc, mesh as mesh_lib, optim, smart_task, state as state_lib
+from decompgail_jax.train.task import DataSpec
+
+
+def _peak_bytes() -> tuple[int, str]:
+  stats = jax.local_devices()[0].memory_stats() or {}
+  if "peak_bytes_in_use" in stats:
+    return int(stats["peak_bytes_in_use"]), "device"
+  return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024, "host-rss"
+
+
+def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, vocab_size: int) -> dict:
+  mesh = mesh_lib.make_mesh(jax.local_devices())
+  cfg = ml_collections.ConfigDict()
+  cfg.tokens = tokens_config()
+  cfg.tokens.vocab_size = vocab_size
+  cfg.model = model_config(preset)
+  cfg.model.vocab_size = vocab_size
+  cfg.train = bc.default_train_config()
+  cfg.train.global_batch = batch * mesh.size
+  cfg.data = ml_collections.ConfigDict(dict(max_agents=agents, max_map_tokens=map_tokens, max_edge_points=16,
+                                            max_lane_points=16, max_signal_lanes=2, num_steps=91))
+  rng = np.random.default_rng(0)
+  scenes = [dummy_scene(rng, max_agents=agents, max_map_tokens=map_tokens) for _ in range(cfg.train.global_batch)]
+  host = Batch(scene=stack_scenes(scenes), mask=np.ones(len(scenes), bool))
+  task = smart_task.make_task(cfg, DataSpec(host_batch=cfg.train.global_batch))
+  task = type(task)(**{**task.__dict__, "train_batches": lambda start: iter(())})
+  tx = optim.policy_optimizer(cfg.train)
+  key = jax.random.key(0)
+  abstract = state_lib.abstract_train_state(task.init_params, tx, key, mesh)
+  state = state_lib.create_train_state(task.init_params, tx, key, mesh)
+  step = bc.make_steps(task, tx, cfg.train, mesh, abstract).train
+  data = mesh_lib.shard_batch(host, mesh)
+  t0 = time.perf_counter()
+  state, m = step(state, data)
+  jax.block_until_ready(m)
+  compile_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  for _ in range(steps):
+    state, m = step(state, data)
+  jax.block_until_ready(m)
+  dt = (time.perf_counter() - t0) / steps
+  peak, kind = _peak_bytes()
+  n_params = sum(int(np.size(x)) for x in jax.tree.leaves(state.params))
+  return dict(preset=preset, params=n_params, agents=agents, map_tokens=map_tokens, scenes=len(scenes),
+              step_s=dt, scenes_per_s=len(scenes) / dt, tokens_per_s=len(scenes) * agents * 18 / dt,
+              compile_s=compile_s, peak_gb=peak / 2**30, peak_kind=kind, loss=float(m["loss"]))
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="benchmark train_step", description=__doc__.splitlines()[0])
+  p.add_argument("--presets", default="nano,tiny")
+  p.add_argument("--agents", default="32,64,128")
+  p.add_argument("--map-tokens", type=int, default=2048)
+  p.add_argument("--batch", type=int, default=1, help="scenes per device")
+  p.add_argument("--steps", type=int, default=5)
+  p.add_argument("--vocab-size", type=int, default=2048)
+  args = p.parse_args(argv)
+  print(f"# {mesh_lib.describe()}; map tokens {args.map_tokens}; vocab {args.vocab_size}")
+  for preset in args.presets.split(","):
+    for a in (int(x) for x in args.agents.split(",")):
+      r = bench(preset, a, args.map_tokens, args.batch, args.steps, args.vocab_size)
+      print(f"{r['preset']:5s} params={r['params']} agents={a:4d} scenes={r['scenes']} step={r['step_s']:.3f}s "
+            f"scenes/s={r['scenes_per_s']:.2f} tokens/s={r['tokens_per_s']:.0f} compile={r['compile_s']:.1f}s "
+            f"peak={r['peak_gb']:.2f}GiB({r['peak_kind']}) loss={r['loss']:.3f}", flush=True)
+  return 0
+
+
+if __name__ == "__main__":
+  raise SystemExit(main())

@@ -1,0 +1,44 @@
+"""bin/train_bc: behaviour-cloning pretraining (teacher forcing), resuming from the workdir.
+
+  bin/train_bc --config configs/FILE.py[:ARG] --workdir DIR [key=value ...]
+
+Overrides address the config tree, e.g. `train.num_steps=2000 train.global_batch=32`. Multi-process
+jobs (JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID, or SLURM / Open MPI) are
+initialised automatically; every process runs the same command. SIGTERM / SIGINT save a checkpoint
+and exit with 128 + signal; rerunning the same command resumes.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+from typing import Sequence
+
+from decompgail_jax.cli.common import make_parser, run
+
+
+def main(argv: Sequence[str] | None) -> int:
+  p = make_parser("train_bc", "BC pretraining of the motion-token policy")
+  p.add_argument("--config", required=True, help="configs/FILE.py[:ARG]")
+  p.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, tb/)")
+  p.add_argument("overrides", nargs="*", help="config overrides key=value")
+  args = p.parse_args(argv)
+  logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+  for noisy in ("absl", "jax", "orbax"):
+    logging.getLogger(noisy).setLevel(logging.WARNING)
+
+  from decompgail_jax.train import mesh as mesh_lib
+  mesh_lib.maybe_initialize_distributed()
+  from decompgail_jax.configlib import load_config
+  from decompgail_jax.train import bc
+
+  config = load_config(args.config, args.overrides)
+  result = bc.train_and_evaluate(config, args.workdir)
+  m = result.last_metrics
+  summary = " ".join(f"{k}={m[k]:.4g}" for k in ("loss", "accuracy", "val_loss", "val_accuracy") if k in m)
+  print(f"train_bc: update {result.update}/{config.train.num_steps} {summary} best_step={result.best_step} "
+        f"checkpoints={result.checkpoint_dir}", file=sys.stderr)
+  return 0 if result.stopped_by is None else 128 + int(result.stopped_by)
+
+
+if __name__ == "__main__":
+  run(main)

@@ -1,0 +1,1 @@
+"""Training infrastructure: mesh, train state, optimizers, checkpointing, logging and BC pretraining."""

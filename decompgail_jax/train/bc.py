@@ -1,0 +1,335 @@
+"""BC pretraining: label-smoothed next-token cross-entropy, the sharded train / eval steps and the loop.
+
+`train_and_evaluate(config, workdir)` resumes from the newest checkpoint in `workdir` and continues
+bit-identically to an uninterrupted run: the state holds params, optimizer state (with the
+gradient accumulator), step and loop key; per-step dropout keys are `fold_in(key, step)`; the data
+iterator restarts at the saved micro step. All intervals (num_steps, log/eval/checkpoint_every,
+checkpoint numbers) count optimizer updates; one update = `grad_accum_steps` micro steps.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+import math
+import signal
+import threading
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+
+from decompgail_jax.errors import UserError
+from decompgail_jax.train import checkpointing, mesh as mesh_lib, metrics_log, optim, state as state_lib
+from decompgail_jax.train.task import BCTask, DataSpec, TokenPredictions, make_task
+
+_log = logging.getLogger(__name__)
+
+
+def default_train_config() -> ml_collections.ConfigDict:
+  """The `config.train` section for BC (smart_catk.md 7.1 defaults; sizes for the synthetic world).
+
+  Derived, not stored: per-device batch = global_batch / (grad_accum_steps x devices).
+  """
+  return ml_collections.ConfigDict(dict(
+      task="smart",             # see train.task.TASKS
+      train_cache="",           # bin/preprocess cache folder of the training split (task "smart")
+      eval_cache="",            # ... of the validation split ('' disables validation)
+      eval_max_batches=0,       # validation batches per evaluation (0: the whole split)
+      train_max_agents=32,      # CAT-K train_max_num: agents in the loss per training scene
+      seed=817,
+      global_batch=8,           # scenes per optimizer update, over all devices and micro steps
+      grad_accum_steps=1,       # micro steps per update (optax.MultiSteps)
+      num_steps=1000,           # optimizer updates
+      learning_rate=5e-4,
+      min_lr_ratio=0.01,        # cosine decays to learning_rate * min_lr_ratio
+      warmup_steps=0,
+      schedule="cosine",
+      weight_decay=0.01,
+      b1=0.9, b2=0.999, eps=1e-8,
+      clip_norm=0.5,            # global-norm clipping (CAT-K 0.5; 1.0 also common); <= 0 disables
+      label_smoothing=0.1,
+      topk=5,                   # topk_accuracy: target among the k highest logits
+      log_every=50,
+      eval_every=500,           # 0 disables validation
+      checkpoint_every=500,
+      keep=3,                   # most recent checkpoints kept
+      keep_best=1,              # plus the best by best_metric (0: none)
+      best_metric="val_loss",
+      best_mode="min",
+      async_checkpoint=True,
+      progress=True,
+      tensorboard=True,
+  ))
+
+
+# ----------------------------------------------------------------------------------------------
+# Loss and metrics (pure).
+
+
+def token_stats(pred: TokenPredictions, label_smoothing: float, topk: int) -> dict[str, jax.Array]:
+  """Sums over the masked entries: loss_sum, correct, topk_correct, count (all f32 [])."""
+  logits = pred.logits.astype(jnp.float32)
+  num_classes = logits.shape[-1]
+  targets = jnp.clip(pred.targets, 0, num_classes - 1)
+  labels = optax.smooth_labels(jax.nn.one_hot(targets, num_classes), label_smoothing)
+  ce = optax.softmax_cross_entropy(logits, labels)
+  mask = pred.mask.astype(jnp.float32)
+  target_logit = jnp.take_along_axis(logits, targets[..., None], axis=-1)
+  rank = jnp.sum(logits > target_logit, axis=-1)  # how many classes score strictly higher
+  return {
+      "loss_sum": jnp.sum(ce * mask),
+      "correct": jnp.sum((rank == 0) * mask),
+      "topk_correct": jnp.sum((rank < topk) * mask),
+      "count": jnp.sum(mask),
+  }
+
+
+def stats_to_metrics(stats: dict[str, Any]) -> dict[str, Any]:
+  """Means over the masked entries (0 when there are none)."""
+  n = jnp.maximum(stats["count"], 1.0)
+  return {"loss": stats["loss_sum"] / n, "accuracy": stats["correct"] / n,
+          "topk_accuracy": stats["topk_correct"] / n, "num_tokens": stats["count"]}
+
+
+def bc_loss(params: Any, batch: Any, key: jax.Array | None, *, predict: Callable, label_smoothing: float,
+            topk: int) -> tuple[jax.Array, dict[str, jax.Array]]:
+  """Mean label-smoothed CE over the valid (agent, step) entries of the whole (global) batch."""
+  stats = token_stats(predict(params, batch, key), label_smoothing, topk)
+  return stats["loss_sum"] / jnp.maximum(stats["count"], 1.0), stats
+
+
+# ----------------------------------------------------------------------------------------------
+# Steps (pure; jitted by `make_steps`).
+
+
+def train_step(state: state_lib.TrainState, batch: Any, *, predict: Callable, tx: optax.GradientTransformation,
+               label_smoothing: float, topk: int) -> tuple[state_lib.TrainState, dict[str, jax.Array]]:
+  """One micro step: forward, backward, optimizer (MultiSteps applies the update every k calls)."""
+  key = jax.random.fold_in(state.key, state.step)
+  loss_fn = functools.partial(bc_loss, predict=predict, label_smoothing=label_smoothing, topk=topk)
+  (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, key)
+  updates, opt_state = tx.update(grads, state.opt_state, state.params)
+  params = optax.apply_updates(state.params, updates)
+  metrics = stats_to_metrics(stats)
+  metrics["loss"] = loss
+  metrics["grad_norm"] = optax.tree.norm(grads)
+  new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
+  return new_state, metrics
+
+
+def eval_step(params: Any, batch: Any, *, predict: Callable, label_smoothing: float, topk: int) -> dict:
+  """Sums (see `token_stats`) of one validation batch, deterministic (no dropout)."""
+  return token_stats(predict(params, batch, None), label_smoothing, topk)
+
+
+@dataclasses.dataclass(frozen=True)
+class Steps:
+  """The jitted steps for one mesh: `train(state, batch)` (donates state) and `eval(params, batch)`."""
+  train: Callable
+  eval: Callable
+
+
+def make_steps(task: BCTask, tx: optax.GradientTransformation, cfg: ml_collections.ConfigDict,
+               mesh: jax.sharding.Mesh, abstract_state: Any) -> Steps:
+  """jit over the mesh: batch sharded on 'data', state replicated; the same code on 1 or N devices."""
+  shardings = jax.tree.map(lambda a: a.sharding, abstract_state)
+  rep, data = mesh_lib.replicated(mesh), mesh_lib.batch_sharded(mesh)
+  kw = dict(predict=task.predict, label_smoothing=float(cfg.label_smoothing), topk=int(cfg.topk))
+  train = jax.jit(functools.partial(train_step, tx=tx, **kw), in_shardings=(shardings, data),
+                  out_shardings=(shardings, rep), donate_argnums=0)
+  evaluate = jax.jit(functools.partial(eval_step, **kw), in_shardings=(shardings.params, data), out_shardings=rep)
+  return Steps(train=train, eval=evaluate)
+
+
+def evaluate(steps: Steps, params: Any, batches, mesh) -> dict[str, float]:
+  """val_loss, val_accuracy, val_topk_accuracy over all validation batches (token-weighted)."""
+  total = None
+  for b in batches:
+    s = steps.eval(params, mesh_lib.shard_batch(b, mesh))
+    total = s if total is None else jax.tree.map(jnp.add, total, s)
+  if total is None:
+    return {}
+  m = jax.device_get(stats_to_metrics(total))
+  return {f"val_{k}": float(v) for k, v in m.items()}
+
+
+# ----------------------------------------------------------------------------------------------
+# The loop.
+
+
+class TrainingDivergedError(UserError):
+  """A non-finite loss or gradient norm: training stops, nothing is saved after the last good step."""
+
+
+class StopSignals:
+  """SIGTERM / SIGINT set a flag; the loop saves a checkpoint at the next update and returns.
+
+  A second SIGINT raises KeyboardInterrupt at once. Handlers are installed only from the main thread.
+  """
+
+  def __init__(self, signals=(signal.SIGTERM, signal.SIGINT)):
+    self.signals = tuple(signals)
+    self.received: int | None = None
+    self._previous = {}
+
+  def handler(self, signum, frame=None) -> None:
+    if self.received is not None and signum == signal.SIGINT:
+      raise KeyboardInterrupt
+    self.received = signum
+
+  def __enter__(self) -> "StopSignals":
+    if threading.current_thread() is threading.main_thread():
+      for s in self.signals:
+        self._previous[s] = signal.signal(s, self.handler)
+    return self
+
+  def __exit__(self, *exc) -> None:
+    for s, prev in self._previous.items():
+      signal.signal(s, prev)
+    self._previous.clear()
+
+  def stop_requested(self) -> bool:
+    """Agreed across processes (any process signalled -> all stop at the same update)."""
+    flag = self.received is not None
+    if jax.process_count() > 1:
+      from jax.experimental import multihost_utils
+      flag = bool(np.any(multihost_utils.process_allgather(np.asarray(flag))))
+    return flag
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainResult:
+  """What a run ended with. `stopped_by`: None (finished) or the signal number that stopped it."""
+  state: Any
+  update: int
+  stopped_by: int | None
+  last_metrics: dict
+  best_step: int | None
+  checkpoint_dir: str
+
+
+def _check_finite(window: list[dict], first_update: int, accum: int, ckpt: checkpointing.Checkpointer) -> None:
+  for i, m in enumerate(window):
+    bad = {k: float(m[k]) for k in ("loss", "grad_norm") if not math.isfinite(float(m[k]))}
+    if bad:
+      update = first_update + i // accum + 1
+      last = ckpt.latest_step()
+      where = f"last good checkpoint: step {last} in {ckpt.directory}" if last is not None else \
+          "no checkpoint was saved yet"
+      raise TrainingDivergedError(
+          f"non-finite {', '.join(f'{k}={v}' for k, v in bad.items())} at update {update} (micro step "
+          f"{first_update * accum + i}); stopped without saving; {where} (lower train.learning_rate or "
+          f"train.clip_norm, or check the data)")
+
+
+def _window_means(window: list[dict]) -> dict[str, float]:
+  w = np.asarray([m["num_tokens"] for m in window], np.float64)
+  wsum = max(float(w.sum()), 1.0)
+  out = {k: float(np.sum([m[k] * wi for m, wi in zip(window, w)]) / wsum) for k in ("loss", "accuracy", "topk_accuracy")}
+  out["grad_norm"] = float(np.mean([m["grad_norm"] for m in window]))
+  out["num_tokens"] = float(np.mean(w))
+  return out
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: BCTask | None = None,
+                       mesh: jax.sharding.Mesh | None = None, stop: StopSignals | None = None) -> TrainResult:
+  """Trains (or resumes) BC in `workdir`: checkpoints, metrics.jsonl, tb/ and a progress bar."""
+  cfg = config.train
+  mesh = mesh_lib.make_mesh() if mesh is None else mesh
+  accum = int(cfg.grad_accum_steps)
+  per_dev = mesh_lib.per_device_batch(int(cfg.global_batch), accum, mesh.size)
+  local_devices = sum(1 for d in mesh.devices.flat if d.process_index == jax.process_index())
+  spec = DataSpec(host_batch=per_dev * local_devices, process_index=jax.process_index(),
+                  process_count=jax.process_count())
+  task = make_task(config, spec) if task is None else task
+  num_updates = int(cfg.num_steps)
+  tx = optim.policy_optimizer(cfg, num_updates=num_updates)
+  schedule = optim.make_schedule(optim.OptimConfig.from_config(cfg, num_updates))
+  key = jax.random.key(int(cfg.seed))
+  abstract = state_lib.abstract_train_state(task.init_params, tx, key, mesh)
+  ckpt = checkpointing.Checkpointer(workdir, config=config, vocab_hash=task.vocab_hash, keep=cfg.keep,
+                                    keep_best=cfg.keep_best, best_metric=cfg.best_metric,
+                                    best_mode=cfg.best_mode, async_save=cfg.async_checkpoint)
+  latest = ckpt.latest_step()
+  if latest is not None:
+    state = ckpt.restore(latest, abstract, vocab_hash=task.vocab_hash)
+    _log.info("resumed from %s/%d", ckpt.directory, latest)
+  else:
+    state = state_lib.create_train_state(task.init_params, tx, key, mesh)
+  micro = int(jax.device_get(state.step))
+  if micro % accum:
+    raise UserError(f"{ckpt.directory}: checkpoint at micro step {micro} is not a multiple of "
+                    f"train.grad_accum_steps={accum} (was it written with another accumulation?)")
+  update = micro // accum
+  steps = make_steps(task, tx, cfg, mesh, abstract)
+  logger = metrics_log.MetricsLogger(workdir, num_updates, update, tensorboard=cfg.tensorboard,
+                                     progress=cfg.progress, desc="bc")
+  timer = metrics_log.SectionTimer()
+  batches = task.train_batches(micro)
+  window: list = []          # device metrics per micro step since the last flush
+  window_start = update      # update index at the start of the window
+  host_window: list = []     # flushed, not yet logged
+  last_metrics: dict = {}
+  stop = StopSignals() if stop is None else stop
+  stopped_by = None
+  try:
+    with stop:
+      while update < num_updates:
+        for _ in range(accum):
+          with timer.section("data"):
+            batch = mesh_lib.shard_batch(next(batches), mesh)
+          with timer.section("step"):
+            state, m = steps.train(state, batch)
+          window.append(m)
+        update += 1
+        logger.advance()
+        stop_now = stop.stop_requested()
+        final = update == num_updates
+        do_eval = bool(cfg.eval_every) and task.eval_batches is not None and (update % cfg.eval_every == 0 or final)
+        do_ckpt = update % cfg.checkpoint_every == 0 or final or do_eval or stop_now
+        do_log = update % cfg.log_every == 0 or final or stop_now
+        if not (do_log or do_ckpt):
+          continue
+        with timer.section("step"):
+          fetched = jax.device_get(window)
+        _check_finite(fetched, window_start, accum, ckpt)
+        host_window.extend(fetched)
+        window, window_start = [], update
+        eval_metrics = None
+        if do_eval:
+          with timer.section("eval"):
+            eval_metrics = evaluate(steps, state.params, task.eval_batches(), mesh)
+          logger.write(update, eval_metrics)
+          last_metrics.update(eval_metrics)
+        if do_ckpt:
+          with timer.section("checkpoint"):
+            ckpt.save(update, state, metrics=eval_metrics)
+        if do_log and host_window:
+          sections, elapsed = timer.reset()
+          n_updates = len(host_window) / accum
+          line = _window_means(host_window)
+          line["lr"] = float(schedule(update - 1))
+          busy = elapsed - sections.get("eval", 0.0)
+          line["steps_per_sec"] = n_updates / max(busy, 1e-9)
+          for name in ("data", "step", "checkpoint"):
+            line[f"{'data_wait' if name == 'data' else name}_s"] = sections.get(name, 0.0) / n_updates
+          logger.write(update, line)
+          last_metrics.update(line)
+          host_window = []
+        if stop_now:
+          stopped_by = stop.received if stop.received is not None else int(signal.SIGTERM)
+          logger.message(f"bc: stopped by signal {stopped_by} at update {update}; checkpoint saved in "
+                         f"{ckpt.directory}")
+          break
+    ckpt.wait()
+    best = ckpt.best_step()
+  finally:
+    ckpt.close()
+    logger.close()
+  return TrainResult(state=state, update=update, stopped_by=stopped_by, last_metrics=last_metrics,
+                     best_step=best, checkpoint_dir=ckpt.directory)

@@ -1,0 +1,268 @@
+"""The one module that talks to Orbax: save / restore train states, configs and the vocabulary hash.
+
+Layout: `<workdir>/checkpoints/<step>/{state,config,meta}` written by an Orbax `CheckpointManager`
+with a Composite of `StandardSave` (the train state, PRNG keys stored as key data) and two
+`JsonSave` items (the config, and `{"vocab_hash", "step", "metrics"}`). Retention: the last
+`keep` checkpoints plus the `keep_best` best by a validation metric. Saves are asynchronous;
+`wait()` blocks until the last one is on disk. A later move to the Orbax v1 API touches only here.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+from typing import Any, Mapping
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+from orbax.checkpoint import checkpoint_managers as ocm
+
+from decompgail_jax.errors import UserError
+
+CHECKPOINT_SUBDIR = "checkpoints"
+_ITEMS = ("state", "config", "meta")
+_log = logging.getLogger(__name__)
+
+
+class VocabularyMismatchError(UserError):
+  """A checkpoint made with another motion vocabulary than the one configured now."""
+
+
+def _is_key(x: Any) -> bool:
+  return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _to_saveable(tree: Any) -> Any:
+  """Typed PRNG keys -> their uint32 key data (what Orbax stores)."""
+  return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+
+
+def _key_impl(abstract_key: jax.ShapeDtypeStruct) -> str:
+  impl = []
+  jax.eval_shape(lambda k: impl.append(str(jax.random.key_impl(k))) or 0, abstract_key)
+  return impl[0]
+
+
+def _abstract_saveable(abstract: Any) -> Any:
+  def conv(x):
+    if not _is_key(x):
+      return x
+    data = jax.eval_shape(jax.random.key_data, jax.ShapeDtypeStruct(x.shape, x.dtype))
+    return jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=getattr(x, "sharding", None))
+  return jax.tree.map(conv, abstract)
+
+
+def _from_saveable(abstract: Any, restored: Any) -> Any:
+  return jax.tree.map(lambda a, r: jax.random.wrap_key_data(r, impl=_key_impl(a)) if _is_key(a) else r,
+                      abstract, restored)
+
+
+def _has_steps(path: str) -> bool:
+  return os.path.isdir(path) and any(n.isdigit() for n in os.listdir(path))
+
+
+class _DropNoise(logging.Filter):
+  """Orbax logs a warning for every save without metrics; ours are intentional (non-eval steps)."""
+  _NOISE = ("did not provide metrics",)
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    msg = record.getMessage()
+    return not any(n in msg for n in self._NOISE)
+
+
+def _quiet_orbax_logs() -> None:
+  absl_logger = logging.getLogger("absl")
+  if not any(isinstance(f, _DropNoise) for f in absl_logger.filters):
+    absl_logger.addFilter(_DropNoise())
+
+
+def _metric_fn(name: str):
+  def fn(metrics: Mapping[str, Any]) -> float:
+    value = metrics.get(name)
+    return float("inf") if value is None else float(value)
+  return fn
+
+
+class Checkpointer:
+  """Periodic async checkpoints of a train state under `<workdir>/checkpoints`.
+
+  Args:
+    workdir: the run directory.
+    config: the run's config (a ConfigDict or dict; stored as JSON with every checkpoint).
+    vocab_hash: hash of the motion vocabulary (stored; a mismatch on restore is a UserError).
+    keep: how many of the most recent checkpoints to keep.
+    keep_best: how many best-by-`best_metric` checkpoints to keep in addition (0: none).
+    best_metric / best_mode: the metric passed to `save(..., metrics=...)` and "min" or "max".
+    async_save: write in a background thread (call `wait()` before reading the files).
+    read_only: open an existing directory for restoring only (never creates it).
+  """
+
+  def __init__(self, workdir: str | os.PathLike, *, config: Any = None, vocab_hash: str = "",
+               keep: int = 3, keep_best: int = 1, best_metric: str = "val_loss", best_mode: str = "min",
+               async_save: bool = True, read_only: bool = False):
+    if best_mode not in ("min", "max"):
+      raise UserError(f"config: checkpoint best_mode must be 'min' or 'max', got {best_mode!r}")
+    self.directory = os.path.join(os.path.abspath(os.fspath(workdir)), CHECKPOINT_SUBDIR)
+    self.vocab_hash = str(vocab_hash)
+    self.best_metric, self.best_mode = best_metric, best_mode
+    self._config_json = _config_to_json(config)
+    policies = [ocm.LatestN(n=max(1, int(keep)))]
+    if keep_best > 0:
+      policies.append(ocm.BestN(get_metric_fn=_metric_fn(best_metric), reverse=best_mode == "min",
+                                n=int(keep_best), keep_checkpoints_without_metrics=False))
+    options = ocp.CheckpointManagerOptions(
+        preservation_policy=ocm.AnyPreservationPolicy(policies), enable_async_checkpointing=async_save,
+        create=not read_only, best_fn=_metric_fn(best_metric), best_mode=best_mode)
+    handlers = {"state": ocp.StandardCheckpointHandler(), "config": ocp.JsonCheckpointHandler(),
+                "meta": ocp.JsonCheckpointHandler()}
+    _quiet_orbax_logs()
+    self._mngr = ocp.CheckpointManager(self.directory, options=options, item_handlers=handlers)
+
+  # --- saving -------------------------------------------------------------------------------
+  def save(self, step: int, state: Any, metrics: Mapping[str, float] | None = None) -> bool:
+    """Starts an (async) save of `state` at `step`; `metrics` (validation) rank the best ones."""
+    metrics = None if metrics is None else {k: float(v) for k, v in metrics.items()}
+    meta = {"vocab_hash": self.vocab_hash, "step": int(step), "metrics": metrics}
+    args = ocp.args.Composite(state=ocp.args.StandardSave(_to_saveable(state)),
+                              config=ocp.args.JsonSave(self._config_json), meta=ocp.args.JsonSave(meta))
+    return self._mngr.save(int(step), args=args, metrics=metrics, force=True)
+
+  def wait(self) -> None:
+    self._mngr.wait_until_finished()
+
+  def close(self) -> None:
+    self._mngr.wait_until_finished()
+    self._mngr.close()
+
+  # --- querying -----------------------------------------------------------------------------
+  def all_steps(self) -> list[int]:
+    return sorted(self._mngr.all_steps())
+
+  def latest_step(self) -> int | None:
+    return self._mngr.latest_step()
+
+  def best_step(self) -> int | None:
+    """The kept step with the best `best_metric` (None when no checkpoint has metrics)."""
+    scored = []
+    for s in self.all_steps():
+      m = self.read_meta(s).get("metrics") or {}
+      if self.best_metric in m:
+        scored.append((m[self.best_metric], s))
+    if not scored:
+      return None
+    best = min(scored) if self.best_mode == "min" else max(scored)
+    return best[1]
+
+  def read_meta(self, step: int) -> dict:
+    return self._read_json(step, "meta")
+
+  def read_config(self, step: int) -> dict:
+    return self._read_json(step, "config")
+
+  def _read_json(self, step: int, item: str) -> dict:
+    try:
+      out = self._mngr.restore(int(step), args=ocp.args.Composite(**{item: ocp.args.JsonRestore()}))
+    except (FileNotFoundError, ValueError, KeyError) as e:
+      raise UserError(f"{self.directory}/{step}: checkpoint item {item!r} is missing or unreadable "
+                      f"({type(e).__name__})") from None
+    return dict(out[item] or {})
+
+  # --- restoring ----------------------------------------------------------------------------
+  def check_vocab(self, step: int, vocab_hash: str | None) -> None:
+    saved = self.read_meta(step).get("vocab_hash", "")
+    if vocab_hash is not None and saved != vocab_hash:
+      raise VocabularyMismatchError(
+          f"{self.directory}/{step}: checkpoint vocabulary hash {saved or '<none>'} differs from the "
+          f"configured vocabulary's {vocab_hash or '<none>'} (tokens.vocab_path)")
+
+  def restore(self, step: int, abstract_state: Any, vocab_hash: str | None = None) -> Any:
+    """Restores the state at `step` with the shapes/dtypes/shardings of `abstract_state`."""
+    self.check_vocab(step, vocab_hash)
+    restored = self._mngr.restore(
+        int(step), args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract_saveable(abstract_state))))
+    return _from_saveable(abstract_state, restored["state"])
+
+
+def _config_to_json(config: Any) -> dict:
+  if config is None:
+    return {}
+  if hasattr(config, "to_json_best_effort"):
+    return json.loads(config.to_json_best_effort())
+  return json.loads(json.dumps(config, default=str))
+
+
+def restore_latest(workdir: str | os.PathLike, abstract_state: Any, vocab_hash: str | None = None) -> Any | None:
+  """The newest train state under `<workdir>/checkpoints`, or None when there is none."""
+  directory = os.path.join(os.fspath(workdir), CHECKPOINT_SUBDIR)
+  if not _has_steps(directory):
+    return None
+  ckpt = Checkpointer(workdir, keep_best=0, read_only=True)
+  try:
+    step = ckpt.latest_step()
+    return None if step is None else ckpt.restore(step, abstract_state, vocab_hash)
+  finally:
+    ckpt.close()
+
+
+def _resolve(checkpoint_dir: str | os.PathLike, step: int | str | None) -> tuple[str, int]:
+  """(`workdir` holding `checkpoints/`, step) from a workdir, a checkpoints dir or a step dir."""
+  path = os.path.abspath(os.fspath(checkpoint_dir))
+  if not os.path.isdir(path):
+    raise FileNotFoundError(f"{path}: checkpoint directory not found")
+  if os.path.basename(path).isdigit() and os.path.isdir(os.path.join(path, "state")):
+    root, step = os.path.dirname(path), int(os.path.basename(path))
+  elif _has_steps(os.path.join(path, CHECKPOINT_SUBDIR)):
+    root = os.path.join(path, CHECKPOINT_SUBDIR)
+  elif _has_steps(path):
+    root = path
+  else:
+    raise UserError(f"{path}: no Orbax checkpoint steps found")
+  workdir = os.path.dirname(root)
+  if os.path.basename(root) != CHECKPOINT_SUBDIR:
+    raise UserError(f"{root}: expected a '{CHECKPOINT_SUBDIR}' directory written by Checkpointer")
+  if step is None or step == "latest" or step == "best":
+    ckpt = Checkpointer(workdir, keep_best=0, read_only=True)
+    try:
+      chosen = ckpt.best_step() if step == "best" else ckpt.latest_step()
+      chosen = ckpt.latest_step() if chosen is None else chosen
+    finally:
+      ckpt.close()
+    step = chosen
+  return workdir, int(step)
+
+
+def restore_params(checkpoint_dir: str | os.PathLike, step: int | str | None = None,
+                   vocab_hash: str | None = None) -> Any:
+  """The params (numpy-backed jax arrays on the default device) of a saved train state.
+
+  `checkpoint_dir` is a workdir, its `checkpoints/` directory or one step directory; `step` is
+  an int, "latest" (default) or "best". Needs no model code, so it serves research code,
+  submissions and parameter counting.
+  """
+  workdir, step = _resolve(checkpoint_dir, step)
+  ckpt = Checkpointer(workdir, keep_best=0, read_only=True)
+  try:
+    ckpt.check_vocab(step, vocab_hash)
+    meta = ckpt._mngr.item_metadata(step)["state"]
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    tree = meta.tree if hasattr(meta, "tree") else meta
+    abstract = jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device), tree)
+    restored = ckpt._mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
+  finally:
+    ckpt.close()
+  return restored["state"]["params"]
+
+
+def read_checkpoint_config(checkpoint_dir: str | os.PathLike, step: int | str | None = None) -> dict:
+  """The config (as a dict) stored with a checkpoint."""
+  workdir, step = _resolve(checkpoint_dir, step)
+  ckpt = Checkpointer(workdir, keep_best=0, read_only=True)
+  try:
+    return ckpt.read_config(step)
+  finally:
+    ckpt.close()
+
+
+def count_params(params: Any) -> int:
+  return int(sum(np.size(x) for x in jax.tree.leaves(params)))

@@ -1,0 +1,125 @@
+"""The BC task of the SMART policy: cached scenes -> tokens -> teacher-forced logits and BC targets.
+
+Per scene (vmapped over the batch): tokenize the logged agents with the motion vocabulary, encode
+the map tokens, run the policy teacher-forced over the 18 token steps, and build the recovery
+targets (smart_catk.md 7.1: the token from input pose k to the raw log at k+1, positions 1..16).
+The loss mask is valid input ∧ valid target ∧ real agent ∧ real scene, and in training also the
+CAT-K train mask (smart_catk.md 3): role agents, or agents within 100 m of the AV at the current
+step with >= 5 valid future steps, at most `train_max_agents` of them (role agents first, the rest
+by a random priority from the step key); positions beyond 150 m of the AV count as invalid.
+"""
+from __future__ import annotations
+
+import itertools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from decompgail_jax.data import scene as scene_lib
+from decompgail_jax.errors import UserError
+from decompgail_jax.train.task import BCTask, DataSpec, TokenPredictions
+
+
+def load_vocabulary(tokens_cfg: ml_collections.ConfigDict):
+  """`tokens.vocab_path`, or (when empty) the small synthetic vocabulary built from the config."""
+  from decompgail_jax.tokens import vocab as vocab_lib
+  if tokens_cfg.vocab_path:
+    return vocab_lib.load_vocab(tokens_cfg.vocab_path)
+  return vocab_lib.synthetic_vocab(tokens_cfg)
+
+
+def train_mask(scene: scene_lib.Scene, key: jax.Array, max_agents: int) -> tuple[jax.Array, jax.Array]:
+  """CAT-K's training transform for one scene: (valid bool [A, T] within 150 m of the AV, train bool [A])."""
+  cur = scene_lib.CURRENT_INDEX
+  valid = scene.agent_valid & scene.agent_mask[:, None]
+  is_av = scene.agent_role[:, 0] & scene.agent_mask
+  av = jnp.argmax(is_av)
+  d = jnp.linalg.norm(scene.agent_xyz - scene.agent_xyz[av][None], axis=-1)  # [A, T]
+  valid = valid & ((d < 150.0) | ~jnp.any(is_av))
+  role = jnp.any(scene.agent_role, axis=-1) & scene.agent_mask
+  near = (d[:, cur] < 100.0) & (jnp.sum(valid[:, cur + 1:], axis=-1) >= 5)
+  cand = (role | near) & scene.agent_mask
+  priority = jnp.where(role, 2.0, jax.random.uniform(key, role.shape)) + jnp.where(cand, 0.0, -10.0)
+  rank = jnp.argsort(jnp.argsort(-priority))
+  return valid, cand & (rank < max_agents)
+
+
+def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
+  """The SMART BC task over `config.train.train_cache` / `config.train.eval_cache` (cache folders)."""
+  from decompgail_jax.models.policy import SmartPolicy, agent_inputs
+  from decompgail_jax.models.presets import ModelConfig
+  from decompgail_jax.tokens import agent as agent_tok
+  from decompgail_jax.tokens import map as map_tok
+
+  vocab = load_vocabulary(config.tokens)
+  mcfg = ModelConfig.from_config(config.model)
+  if mcfg.vocab_size != vocab.size:
+    raise UserError(f"config: model.vocab_size={mcfg.vocab_size} but the vocabulary has {vocab.size} tokens "
+                    f"(tokens.vocab_path={config.tokens.vocab_path!r})")
+  model = SmartPolicy(mcfg)
+  table = agent_tok.vocab_table(vocab)
+  heading_threshold = float(config.tokens.heading_threshold)
+  tcfg = config.train
+  max_train_agents = int(tcfg.get("train_max_agents", 32))
+
+  def scene_inputs(scene):
+    tokens = agent_tok.tokenize_scene(scene, table, heading_threshold)
+    return tokens, map_tok.map_tokens(scene), agent_inputs(tokens, table, scene.agent_shape)
+
+  def init_params(key: jax.Array) -> Any:
+    d = config.data
+    shapes = scene_lib.scene_shapes(d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points,
+                                    d.max_signal_lanes, d.num_steps)
+    scene = scene_lib.Scene.from_dict({k: jnp.zeros(s, dt) for k, (s, dt) in shapes.items()})
+    _, mt, inp = scene_inputs(scene)
+    return model.init({"params": key}, mt, inp)["params"]
+
+  def predict_scene(params, scene, scene_ok, key):
+    train = key is not None
+    if train:
+      mask_key, drop_key = jax.random.split(key)
+      valid, trained = train_mask(scene, mask_key, max_train_agents)
+      scene = scene.replace(agent_valid=valid)
+    tokens, mt, inp = scene_inputs(scene)
+    out = model.apply({"params": params}, mt, inp, deterministic=not train,
+                      rngs={"dropout": drop_key} if train else {})
+    target, mask = agent_tok.recovery_targets(table, tokens.agent_type, tokens.pos, tokens.heading, tokens.valid,
+                                              tokens.gt_pos_raw, tokens.gt_head_raw, tokens.gt_valid_raw)
+    mask = mask & scene.agent_mask[:, None] & scene_ok
+    if train:
+      mask = mask & trained[:, None]
+    return TokenPredictions(logits=out.logits, targets=target, mask=mask)
+
+  def predict(params, batch, key):
+    scenes, ok = batch.scene, batch.mask
+    b = ok.shape[0]
+    if key is None:
+      return jax.vmap(lambda s, m: predict_scene(params, s, m, None))(scenes, ok)
+    return jax.vmap(lambda s, m, k: predict_scene(params, s, m, k))(scenes, ok, jax.random.split(key, b))
+
+  def loader(cache: str, train: bool, start: int = 0):
+    from decompgail_jax.data.loader import SceneLoader
+    if not cache:
+      raise UserError(f"config: train.{'train_cache' if train else 'eval_cache'} is empty (a bin/preprocess cache folder)")
+    lcfg = config.data.loader
+    return SceneLoader(cache, spec.host_batch * spec.process_count, seed=int(tcfg.seed), train=train,
+                       device_put=False, start_batch=start, read_threads=lcfg.read_threads,
+                       read_buffer=lcfg.read_buffer, device_prefetch=lcfg.device_prefetch,
+                       worker_count=lcfg.worker_count)
+
+  def train_batches(start: int):
+    return iter(loader(tcfg.train_cache, True, start))
+
+  eval_batches = None
+  if tcfg.get("eval_cache"):
+    limit = int(tcfg.get("eval_max_batches", 0))
+
+    def eval_batches():
+      it = iter(loader(tcfg.eval_cache, False))
+      return itertools.islice(it, limit) if limit > 0 else it
+
+  return BCTask(init_params=init_params, predict=predict, train_batches=train_batches, eval_batches=eval_batches,
+                vocab_hash=vocab.content_hash, extras={"model": model, "vocab": vocab, "table": table})

@@ -1,0 +1,60 @@
+"""The train state (params, optimizer state, step, loop key), created directly on the mesh."""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+from jax.sharding import Mesh
+
+from decompgail_jax.train import mesh as mesh_lib
+
+
+@flax.struct.dataclass
+class TrainState:
+  """Everything a run needs to continue exactly (all replicated over the mesh).
+
+  step: i32 []        micro steps taken (= optimizer updates x grad_accum_steps).
+  params: pytree      model parameters.
+  opt_state: pytree   optimizer state (includes the gradient accumulator when accumulating).
+  key: key []         loop PRNG key (typed); per-step keys are `fold_in(key, step)`.
+  """
+  step: jax.Array
+  params: Any
+  opt_state: Any
+  key: jax.Array
+
+
+def init_train_state(params_init: Callable[[jax.Array], Any], tx: optax.GradientTransformation,
+                     key: jax.Array) -> TrainState:
+  """Pure init: `params_init(init_key)`, `tx.init(params)`, step 0 and the loop key."""
+  init_key, loop_key = jax.random.split(key)
+  params = params_init(init_key)
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), key=loop_key)
+
+
+def state_shardings(abstract_state: Any, mesh: Mesh) -> Any:
+  """Every leaf replicated (params are small enough; only the batch is sharded)."""
+  rep = mesh_lib.replicated(mesh)
+  return jax.tree.map(lambda _: rep, abstract_state)
+
+
+def abstract_train_state(params_init: Callable[[jax.Array], Any], tx: optax.GradientTransformation,
+                         key: jax.Array, mesh: Mesh) -> TrainState:
+  """Shapes, dtypes and shardings of the state, without allocating it (for restore)."""
+  abstract = jax.eval_shape(lambda k: init_train_state(params_init, tx, k), key)
+  shardings = state_shardings(abstract, mesh)
+  return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings)
+
+
+def create_train_state(params_init: Callable[[jax.Array], Any], tx: optax.GradientTransformation,
+                       key: jax.Array, mesh: Mesh) -> TrainState:
+  """Initialises the state on device with `jit(init, out_shardings=...)` (no host copy of params).
+
+  The same `key` on every host gives the same params everywhere.
+  """
+  abstract = jax.eval_shape(lambda k: init_train_state(params_init, tx, k), key)
+  init = jax.jit(lambda k: init_train_state(params_init, tx, k), out_shardings=state_shardings(abstract, mesh))
+  return init(key)
