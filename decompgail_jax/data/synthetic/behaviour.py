@@ -27,6 +27,7 @@ from decompgail_jax.data.synthetic import signals as sig
 
 DT = 0.1
 ROUTE = 6  # lanes kept ahead in a route
+DECIDE_EVERY = 4  # perception / decision period in steps (0.4 s, a human reaction time)
 KIND_DRIVER, KIND_PARKED, KIND_PED, KIND_STATIC = 0, 1, 2, 3
 TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST, TYPE_OTHER = 1, 2, 3, 4
 MAX_TRACKS = 128
@@ -68,7 +69,7 @@ class _Paths:
 
 def _pose(tab, idx, s):
   """(x, y, heading) at arc length s on polylines idx of a LaneTable / _Paths (s clamped)."""
-  u = np.clip(s / tab.ds[idx], 0.0, tab.count[idx] - 1.000001)
+  u = np.minimum(np.maximum(s / tab.ds[idx], 0.0), tab.count[idx] - 1.000001)
   i = u.astype(np.int64)
   f = u - i
   k = tab.start[idx] + i
@@ -163,20 +164,15 @@ class _Drivers:
     self.cum[i] = _INF
     self.cum[i, :len(r)] = np.concatenate([[0.0], np.cumsum(self.lanes.length[r[:-1]])])
 
-  def advance(self, i: int):
-    """Moves driver i to the next lane of its route (s already reduced by the old lane's length)."""
-    old = self.route[i, 0]
-    self.route[i, :-1] = self.route[i, 1:]
-    self.route[i, -1] = -1
-    self.cum[i, :-1] = self.cum[i, 1:] - self.lanes.length[old]
-    self.cum[i, -1] = _INF
-    valid = self.route[i] >= 0
-    n = int(valid.sum())
-    if n >= 2 and n < ROUTE:
-      ext = self.walk(int(self.route[i, n - 1]), 2, self.typ[i] == TYPE_CYCLIST)
-      if len(ext) == 2:
-        self.route[i, n] = ext[1]
-        self.cum[i, n] = self.cum[i, n - 1] + self.lanes.length[ext[0]]
+  def advance(self, idx: np.ndarray):
+    """Moves drivers idx to the next lane of their routes (routes reach a dead end within ROUTE lanes)."""
+    old_len = self.lanes.length[self.route[idx, 0]]
+    self.s[idx] -= old_len
+    self.route[idx, :-1] = self.route[idx, 1:]
+    self.route[idx, -1] = -1
+    self.cum[idx, :-1] = self.cum[idx, 1:] - old_len[:, None]
+    self.cum[idx, -1] = _INF
+    self.chg[idx] = False
 
 
 def _idm_term(v, gap, dv, s0, T, amax, b):
@@ -221,23 +217,41 @@ class _Peds:
       self.path_cw.append(k)
     self.paths = _Paths(polys)
     self.path_cw = np.asarray(self.path_cw, np.int64)
-    path, s, v_des, wait, lat = [], [], [], [], []
+    path, s, v_des, wait, lat, xy = [], [], [], [], [], []
+
+    def place(p, s_, lat_):
+      x, y, h = _pose(self.paths, np.array([p]), np.array([s_]))
+      q = (x[0] - math.sin(h[0]) * lat_, y[0] + math.cos(h[0]) * lat_)
+      if any((q[0] - a) ** 2 + (q[1] - b) ** 2 < 1.4 ** 2 for a, b in xy):
+        return False
+      xy.append(q)
+      return True
+
     if n_side:
-      for _ in range(n_walk + n_stand):
+      for k in range(n_walk + n_stand):
+        walker = k < n_walk
         p = int(rng.integers(n_side))
+        if not walker:
+          p -= p % 2  # standers keep to the building side of the forward sidewalk
+        s_ = rng.uniform(2.0, max(self.paths.length[p] - 2.0, 2.5))
+        lat_ = -rng.uniform(0.55, 1.0) if walker else -rng.uniform(1.9, 2.3)
+        if not place(p, s_, lat_):
+          continue
         path.append(p)
-        s.append(rng.uniform(2.0, max(self.paths.length[p] - 2.0, 2.5)))
-        v_des.append(rng.uniform(1.0, 1.7) if len(path) <= n_walk else 0.0)
+        s.append(s_)
+        v_des.append(rng.uniform(1.0, 1.7) if walker else 0.0)
         wait.append(False)
-        lat.append(rng.uniform(0.2, 0.9) * (-1.0 if len(path) <= n_walk else rng.choice([-1.0, 1.0])))
+        lat.append(lat_)
     for _ in range(n_cross if len(polys) > n_side else 0):
       p = int(rng.integers(n_side, len(polys)))
+      s_, lat_ = rng.uniform(0.0, 0.6), -rng.uniform(0.45, 1.0)  # keep right on the crosswalk
+      if not place(p, s_, lat_):
+        continue
       path.append(p)
-      mid = rng.random() < 0.3
-      s.append(rng.uniform(0.0, self.paths.length[p] * 0.6) if mid else rng.uniform(0.0, 0.6))
+      s.append(s_)
       v_des.append(rng.uniform(1.1, 1.7))
-      wait.append(not mid)
-      lat.append(rng.uniform(-0.8, 0.8))
+      wait.append(True)
+      lat.append(lat_)
     self.P = len(path)
     self.path = np.asarray(path, np.int64)
     self.s = np.asarray(s, np.float64)
@@ -247,21 +261,32 @@ class _Peds:
     self.lat = np.asarray(lat, np.float64)
     self.crosser = self.path_cw[self.path] >= 0 if self.P else np.zeros(0, bool)
     self.active = np.ones(self.P, bool)
-    self.length = rng.uniform(0.5, 1.0, self.P)
-    self.width = rng.uniform(0.5, 0.9, self.P)
+    self.length = rng.uniform(0.5, 0.9, self.P)
+    self.width = rng.uniform(0.5, 0.8, self.P)
     self.height = rng.uniform(1.5, 1.9, self.P)
     self.heading = None
     self.stand_h = rng.uniform(-np.pi, np.pi, self.P)
+    self.x = self.y = self.h = np.zeros(0)
+    self.movers = np.nonzero(self.v_des > 0)[0]
+    if self.P:
+      self.pose()
 
-  def pose(self):
-    x, y, h = _pose(self.paths, self.path, self.s)
-    self.x, self.y, self.h = x - np.sin(h) * self.lat, y + np.cos(h) * self.lat, h
-    return self.x, self.y, h
+  def pose(self, idx=None):
+    """Updates the poses of pedestrians idx (all when None)."""
+    if idx is None:
+      x, y, h = _pose(self.paths, self.path, self.s)
+      self.x, self.y, self.h = x - np.sin(h) * self.lat, y + np.cos(h) * self.lat, h
+      return
+    x, y, h = _pose(self.paths, self.path[idx], self.s[idx])
+    self.x[idx], self.y[idx], self.h[idx] = x - np.sin(h) * self.lat[idx], y + np.cos(h) * self.lat[idx], h
 
 
 def simulate(net: roads.Network, plan: sig.SignalPlan | None, rng: np.random.Generator, num_steps: int = 91,
-             warmup: int = 20) -> Trajectories:
-  """Runs the world for warmup + num_steps steps at 10 Hz and returns the last num_steps."""
+             warmup: int = 16, trace: dict | None = None) -> Trajectories:
+  """Runs the world for warmup + num_steps steps at 10 Hz and returns the last num_steps.
+
+  `trace`, when given, receives per-step driver internals (lane, s, d, psi, v, gap_l, gap_o) for debugging.
+  """
   L = net.lanes
   T_sim = warmup + num_steps
   times = (np.arange(T_sim) - warmup) * DT
@@ -291,34 +316,37 @@ def simulate(net: roads.Network, plan: sig.SignalPlan | None, rng: np.random.Gen
   N = D.N
   rate = rng.uniform(0.05, 0.35) * (3 - density) / 2 + 0.05
   _update_pose(D, L)
-  if P.P:
-    P.pose()
 
-  rec = {k: np.zeros((N + P.P, num_steps)) for k in ("x", "y", "h", "v", "vh")}
-  rec_valid = np.zeros((N + P.P, num_steps), bool)
+  rec = {k: np.zeros((num_steps, N + P.P)) for k in ("x", "y", "h", "v")}
+  rec_valid = np.zeros((num_steps, N + P.P), bool)
   idsN = np.arange(N)
   first = True
   for t in range(T_sim):
     st_row = sig_states[t]
-    _step_drivers(D, L, st_row, t, P, first, rng)
+    if first or t % DECIDE_EVERY == 0:
+      _perceive(D, L, st_row, t, P)
+      _control(D, first, rng)
+    _integrate(D, L)
     first = False
-    if t % 5 == 0:
+    if t % 10 == 0:
       _mobil(D, L)
       _enter(D, L, net.sources, rng, rate)
-    _step_peds(P, D, walk[t], rng)
+      _update_pose(D, L)
+    _step_peds(P, D, walk[t], rng, t % DECIDE_EVERY == 0)
     if t >= warmup:
       k = t - warmup
-      rec["x"][:N, k] = D.x
-      rec["y"][:N, k] = D.y
-      rec["h"][:N, k] = D.h
-      rec["v"][:N, k] = D.v
-      rec_valid[:N, k] = D.active
+      if trace is not None:
+        for name in ("s", "d", "psi", "v", "gap_l", "gap_o"):
+          trace.setdefault(name, []).append(getattr(D, name).copy())
+        trace.setdefault("lane", []).append(D.route[:, 0].copy())
       if P.P:
-        rec["x"][N:, k] = P.x
-        rec["y"][N:, k] = P.y
-        rec["h"][N:, k] = P.heading
-        rec["v"][N:, k] = P.v
-        rec_valid[N:, k] = P.active
+        rec["x"][k] = np.concatenate([D.x, P.x])
+        rec["y"][k] = np.concatenate([D.y, P.y])
+        rec["h"][k] = np.concatenate([D.h, P.heading])
+        rec["v"][k] = np.concatenate([D.v, P.v])
+        rec_valid[k] = np.concatenate([D.active, P.active])
+      else:
+        rec["x"][k], rec["y"][k], rec["h"][k], rec["v"][k], rec_valid[k] = D.x, D.y, D.h, D.v, D.active
   del idsN
   # Assemble: drivers, pedestrians, parked vehicles, static objects.
   K, Q = len(parked), len(statics)
@@ -331,14 +359,14 @@ def simulate(net: roads.Network, plan: sig.SignalPlan | None, rng: np.random.Gen
   hd = np.zeros((A, num_steps))
   valid = np.zeros((A, num_steps), bool)
   n1 = N + P.P
-  x[:n1], y[:n1], hd[:n1], valid[:n1] = rec["x"], rec["y"], rec["h"], rec_valid
+  x[:n1], y[:n1], hd[:n1], valid[:n1] = rec["x"].T, rec["y"].T, rec["h"].T, rec_valid.T
   stat = np.concatenate([parked, statics]) if K + Q else np.zeros((0, 3))
   x[n1:] = stat[:, 0:1]
   y[n1:] = stat[:, 1:2]
   hd[n1:] = stat[:, 2:3]
   valid[n1:] = True
   speed = np.zeros((A, num_steps))
-  speed[:n1] = rec["v"]
+  speed[:n1] = rec["v"].T
   hd = (hd + np.pi) % (2 * np.pi) - np.pi
   vx, vy = speed * np.cos(hd), speed * np.sin(hd)
   length = np.concatenate([D.length, P.length, pL, rng.uniform(0.4, 1.0, Q)])
@@ -374,7 +402,8 @@ def _update_pose(D: _Drivers, L: roads.LaneTable):
   D.h = h + D.psi
 
 
-def _step_drivers(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds, first: bool, rng):
+def _perceive(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds):
+  """Decision inputs at 5 Hz: leader gap and speed, the nearest stop obstacle, the desired speed."""
   N = D.N
   act = D.active
   lane = np.maximum(D.route[:, 0], 0)
@@ -395,6 +424,7 @@ def _step_drivers(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds, fir
   rank[order] = np.arange(ne)
   gap_l = np.full(N, _INF)
   v_l = np.zeros(N)
+  lead_id = -np.ones(N, np.int64)
   if ne:
     r = rank[:len(ids)] + 1
     rc = np.minimum(r, ne - 1)
@@ -419,6 +449,7 @@ def _step_drivers(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds, fir
     ok = same | use_next
     gap_l[ids] = np.where(ok, gap_l[ids] - half[ids] - half[lead], _INF)
     v_l[ids] = np.where(ok, v[lead], 0.0)
+    lead_id[ids] = np.where(ok, lead, -1)
   D._sorted = (sl, ss, sid)
 
   # --- Next junction lane and the distance to its start.
@@ -426,7 +457,7 @@ def _step_drivers(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds, fir
   kj = np.argmax(rj, 1)
   c = np.where(rj.any(1), D.route[np.arange(N), kj], -1)
   Dj = D.cum[np.arange(N), kj] - s
-  c = np.where((Dj < 70.0) & act, c, -1)
+  c = np.where((Dj < 160.0) & act, c, -1)
   cc = np.maximum(c, 0)
   newc = c != D.c_prev
   D.released &= ~newc
@@ -454,7 +485,9 @@ def _step_drivers(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds, fir
   D.amber_go = np.where(new_amber, v * v / (2.0 * np.maximum(gline, 0.1)) > D.bdil, D.amber_go & amber)
   D.amber_dec = amber
   before = gline > -0.6
-  stop_sig = has_sig & before & (red | (amber & ~D.amber_go))
+  # A slow vehicle whose bumper overshot the line but whose centre has not reached the stop point waits.
+  creep = red & (Dj > 0.0) & (v < 3.0)
+  stop_sig = has_sig & ((before & (red | (amber & ~D.amber_go))) | creep)
   stop_ctrl = (c >= 0) & L.stop_ctrl[cc] & before & ~D.released
   at_line = stop_ctrl & (gline < 3.0) & (v < 0.3)
   D.stop_cnt = np.where(at_line, D.stop_cnt + 1, D.stop_cnt)
@@ -467,9 +500,10 @@ def _step_drivers(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds, fir
   # --- Junction conflicts among drivers near a junction.
   committed = np.where(has_sig, (st == sig.GO) | (st == sig.ARROW_GO) | (amber & D.amber_go) | ~before,
                        np.where(L.stop_ctrl[cc], D.released | ~before, True)) & (c >= 0)
-  near = np.nonzero((c >= 0) & (Dj < 45.0))[0]
+  near = np.nonzero((c >= 0) & (Dj < 20.0 + 6.0 * v))[0]
   gap_div = np.full(N, _INF)
   v_div = np.zeros(N)
+  id_div = -np.ones(N, np.int64)
   if len(near) > 1:
     ci, Di, hi, vi = c[near], Dj[near], half[near], v[near]
     flat = (ci[:, None] * L.num_lanes + ci[None, :]).ravel()
@@ -496,13 +530,32 @@ def _step_drivers(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds, fir
     jd = np.argmin(gd, 1)
     gap_div[near] = gd[np.arange(len(near)), jd]
     v_div[near] = vi[jd]
+    id_div[near] = near[jd]
+  # Safety net inside junctions: a probe ahead of the bumper that would enter another vehicle's box.
+  jn = np.nonzero((c >= 0) & (Dj < 15.0))[0]
+  if len(jn) > 1:
+    reach = 1.5 + 1.0 * v[jn]
+    ch, sh = np.cos(D.h[jn]), np.sin(D.h[jn])
+    hj, wj = half[jn], D.width[jn] / 2
+    hit_d = np.full(len(jn), _INF)
+    for frac in (1.0, 0.5, 0.0):
+      dist = hj + frac * reach
+      qx, qy = D.x[jn] + ch * dist, D.y[jn] + sh * dist
+      rx, ry = qx[:, None] - D.x[jn][None, :], qy[:, None] - D.y[jn][None, :]
+      lon = rx * ch[None, :] + ry * sh[None, :]
+      lat = -rx * sh[None, :] + ry * ch[None, :]
+      inside = (np.abs(lon) < hj[None, :] + 0.3) & (np.abs(lat) < wj[None, :] + wj[:, None] + 0.3)
+      np.fill_diagonal(inside, False)
+      hit_d = np.where(inside.any(1), frac * reach, hit_d)
+    gap_o[jn] = np.minimum(gap_o[jn], np.where(hit_d < _INF, np.maximum(hit_d - 0.3, 0.0) + D.s0[jn], _INF))
   use_div = gap_div < gap_l
   gap_l = np.where(use_div, gap_div, gap_l)
   v_l = np.where(use_div, v_div, v_l)
+  lead_id = np.where(use_div, id_div, lead_id)
 
   # --- Pedestrians in the path ahead (two route segments).
   px, py = P.x, P.y
-  pa = P.active
+  pa = P.active & P.crosser & ~P.wait if P.P else P.active
   close = np.zeros(N, bool)
   if P.P and pa.any():
     close = act & (((D.x[:, None] - px[None, pa]) ** 2 + (D.y[:, None] - py[None, pa]) ** 2).min(1) < 20.0 ** 2)
@@ -511,7 +564,7 @@ def _step_drivers(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds, fir
     nc = len(cl)
     best = np.full(nc, _INF)
     xa, ya, base = D.x[cl], D.y[cl], np.zeros(nc)
-    for ahead in (7.0, 16.0):
+    for ahead in (8.0, 22.0):
       xb, yb = _route_pose(D, L, cl, ahead)
       sx, sy = xb - xa, yb - ya
       sl2 = np.maximum(sx * sx + sy * sy, 1e-6)
@@ -524,28 +577,41 @@ def _step_drivers(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds, fir
       xa, ya, base = xb, yb, base + np.sqrt(sl2)
     gap_o[cl] = np.minimum(gap_o[cl], np.where(best < _INF, np.maximum(best - half[cl] - 1.5, 0.0) + D.s0[cl], _INF))
 
-  # --- IDM.
-  z_l = _idm_term(v, gap_l, v - v_l, D.s0, D.T, D.amax, D.b)
-  z_o = _idm_term(v, gap_o, v, D.s0, D.T, D.amax, D.b)
-  acc = D.amax * (1.0 - (v / v0) ** 4 - np.maximum(z_l, z_o))
+  D.gap_l, D.v_l, D.lead_id, D.gap_o, D.v0e = gap_l, v_l, lead_id, gap_o, v0
+
+
+def _control(D: _Drivers, first: bool, rng):
+  """IDM acceleration command (held until the next decision), with human noise and a jerk limit."""
+  N = D.N
+  v = D.v
+  z_l = _idm_term(v, D.gap_l, v - D.v_l, D.s0, D.T, D.amax, D.b)
+  z_o = _idm_term(v, D.gap_o, v, D.s0, D.T, D.amax, D.b)
+  acc = D.amax * (1.0 - (v / D.v0e) ** 4 - np.maximum(z_l, z_o))
   if first:
     # Start in a steady state: speeds consistent with the gap ahead and the stop lines.
-    g = np.minimum(gap_l, gap_o)
-    v_eq = np.clip(np.minimum((g - D.s0) / D.T, np.sqrt(2.0 * 1.5 * np.maximum(g - D.s0, 0.0))), 0.0, None)
-    D.v = np.minimum(v0 * rng.uniform(0.85, 1.0, N), v_eq)
+    g = np.minimum(D.gap_l, D.gap_o) - D.s0
+    v_eq = np.maximum(np.minimum(g / D.T, np.sqrt(2.0 * 1.5 * np.maximum(g, 0.0))), 0.0)
+    D.v = np.minimum(D.v0e * rng.uniform(0.85, 1.0, N), v_eq)
     D.v[D.v < 0.5] = 0.0
-    v = D.v
     acc = np.zeros(N)
-  D.noise += -D.noise * DT / 1.5 + D.noise_s * math.sqrt(DT) * 1.2 * rng.standard_normal(N)
-  acc = acc + np.where(v > 1.0, D.noise, 0.0)
-  acc = np.minimum(np.maximum(acc, np.maximum(D.a - 1.2, -7.0)), np.minimum(D.a + 0.45, D.amax * 1.2))
-  v_new = np.maximum(v + acc * DT, 0.0)
-  acc = (v_new - v) / DT
+  period = DT * DECIDE_EVERY
+  D.noise += -D.noise * period / 1.5 + D.noise_s * math.sqrt(period) * 1.2 * rng.standard_normal(N)
+  acc = acc + np.where(D.v > 1.0, D.noise, 0.0)
+  lo = np.maximum(D.a - 1.5 * DECIDE_EVERY, -7.0)
+  hi = np.minimum(D.a + 0.15 * DECIDE_EVERY, D.amax * 1.2)
+  D.a = np.minimum(np.maximum(acc, lo), hi)
+  D.wander += -D.wander * period / 4.0 + 0.05 * math.sqrt(period) * rng.standard_normal(N)
+
+
+def _integrate(D: _Drivers, L: roads.LaneTable):
+  """One 0.1 s step: the held acceleration, lateral control, lane transitions, the new pose."""
+  act = D.active
+  v = D.v
+  v_new = np.maximum(v + D.a * DT, 0.0)
   ds = 0.5 * (v + v_new) * DT
-  D.v, D.a = v_new, acc
+  D.v = v_new
 
   # --- Lateral pure pursuit on the Frenet offset; the relative heading turns kinematically.
-  D.wander += -D.wander * DT / 4.0 + 0.05 * math.sqrt(DT) * rng.standard_normal(N)
   target = np.minimum(np.maximum(D.wander, -0.3), 0.3) * D.is_car
   look = np.minimum(np.maximum(2.2 * v_new, 8.0), 38.0)
   psi_des = np.arctan2(target - D.d, look)
@@ -558,27 +624,33 @@ def _step_drivers(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds, fir
 
   # --- Lane transitions along the route; a route that ends leaves the scene.
   for _ in range(2):
-    over = np.nonzero(act & (D.s > L.length[np.maximum(D.route[:, 0], 0)]))[0]
-    for i in over:
-      if D.route[i, 1] < 0:
-        D.active[i] = False
-        continue
-      D.s[i] -= L.length[D.route[i, 0]]
-      D.advance(i)
-      D.chg[i] = False
+    over = act & (D.s > L.length[np.maximum(D.route[:, 0], 0)])
+    if not over.any():
+      break
+    end = over & (D.route[:, 1] < 0)
+    D.active &= ~end
+    act = D.active
+    idx = np.nonzero(over & ~end)[0]
+    if len(idx):
+      D.advance(idx)
   _update_pose(D, L)
 
 
 def _mobil(D: _Drivers, L: roads.LaneTable):
   """MOBIL lane changes (every 0.5 s): incentive beyond a threshold, safe for the new follower."""
-  if not hasattr(D, "_sorted"):
-    return
-  sl, ss, sid = D._sorted
+  lane = np.maximum(D.route[:, 0], 0)
+  ids = np.nonzero(D.active)[0]
+  gid = np.nonzero(D.active & D.chg)[0]
+  ent_id = np.concatenate([ids, gid])
+  ent_lane = np.concatenate([lane[ids], D.prev_lane[gid]])
+  ent_s = np.concatenate([D.s[ids], D.s[gid] * L.length[D.prev_lane[gid]] / L.length[lane[gid]]])
+  order = np.argsort(ent_lane * 1.0e5 + ent_s, kind="stable")
+  sl, ss, sid = ent_lane[order], ent_s[order], ent_id[order]
   if len(sl) == 0:
     return
-  lane = np.maximum(D.route[:, 0], 0)
-  ok = (D.active & ~D.chg & (D.cool <= 0) & (D.typ == TYPE_VEHICLE) & ~L.junction[lane] & ~L.no_change[lane]
-        & (D.s < L.length[lane] - 35.0) & (D.s > 5.0) & (D.v > 2.0))
+  ok = (D.active & ~D.chg & (D.cool <= 0) & (D.typ == TYPE_VEHICLE) & (D.length < 6.5) & ~L.junction[lane]
+        & ~L.no_change[lane]
+        & (D.s < L.length[lane] - 35.0) & (D.s > 15.0) & (D.v > 2.0))
   cand = np.nonzero(ok)[0]
   if len(cand) == 0:
     return
@@ -601,8 +673,16 @@ def _mobil(D: _Drivers, L: roads.LaneTable):
     has_l = (pos < len(sl)) & (sl[pl] == tgt_c)
     has_f = (pos > 0) & (sl[pf] == tgt_c)
     jl, jf = sid[pl], sid[pf]
+    sf = ss[pf]
+    # No follower on the target lane: the last vehicle on its predecessor lane follows.
+    pr = L.pred[tgt_c]
+    pp = np.maximum(np.searchsorted(key, np.maximum(pr, 0) * 1.0e5 + 9.9e4) - 1, 0)
+    has_p = ~has_f & (pr >= 0) & (sl[pp] == pr)
+    jf = np.where(has_p, sid[pp], jf)
+    sf = np.where(has_p, ss[pp] - L.length[np.maximum(pr, 0)], sf)
+    has_f = has_f | has_p
     gl = np.where(has_l, ss[pl] - s_new - D.length[cand] / 2 - D.length[jl] / 2, _INF)
-    gf = np.where(has_f, s_new - ss[pf] - D.length[cand] / 2 - D.length[jf] / 2, _INF)
+    gf = np.where(has_f, s_new - sf - D.length[cand] / 2 - D.length[jf] / 2, _INF)
     ci = cand
     v0 = np.clip(L.speed_mph[tgt_c] * 0.44704 * D.v0f[ci], 1.0, 33.0)
     a_new = D.amax[ci] * (1 - (v[ci] / v0) ** 4 - _idm_term(v[ci], gl, v[ci] - np.where(has_l, v[jl], 0.0),
@@ -615,13 +695,20 @@ def _mobil(D: _Drivers, L: roads.LaneTable):
     take = safe & (gain > D.lc_thr[ci]) & (gain > best_gain)
     best_gain = np.where(take, gain, best_gain)
     best_lane = np.where(take, tgt_c, best_lane)
+  used = set()
   for k in np.nonzero(best_lane >= 0)[0]:
     i, nl = int(cand[k]), int(best_lane[k])
+    if nl in used:
+      continue
+    used.add(nl)
     ol = int(lane[i])
     s_new = D.s[i] * L.length[nl] / L.length[ol]
     xo, yo, ho = _pose(L, np.array([ol]), np.array([D.s[i]]))
     xn, yn, hn = _pose(L, np.array([nl]), np.array([s_new]))
     px, py = xo[0] - math.sin(ho[0]) * D.d[i], yo[0] + math.cos(ho[0]) * D.d[i]
+    # One Newton step puts s_new at the foot point, so the pose is unchanged by the switch.
+    s_new += math.cos(hn[0]) * (px - xn[0]) + math.sin(hn[0]) * (py - yn[0])
+    xn, yn, hn = _pose(L, np.array([nl]), np.array([s_new]))
     D.d[i] = -math.sin(hn[0]) * (px - xn[0]) + math.cos(hn[0]) * (py - yn[0])
     D.psi[i] = D.psi[i] + float(ho[0] - hn[0])
     D.s[i] = s_new
@@ -636,13 +723,13 @@ def _enter(D: _Drivers, L: roads.LaneTable, sources, rng, rate: float):
   pool = np.nonzero(~D.born)[0]
   if len(pool) == 0 or len(sources) == 0 or not hasattr(D, "_sorted"):
     return
-  sl, ss, _ = D._sorted
+  cur = np.where(D.active, D.route[:, 0], -1)
   k = 0
   for l in rng.permutation(sources):
-    if k >= len(pool) or rng.random() > rate * 0.5:
+    if k >= len(pool) or rng.random() > rate * 1.0:
       continue
-    on = sl == l
-    first = ss[on].min() if on.any() else _INF
+    on = (cur == l) | (D.active & D.chg & (D.prev_lane == l))
+    first = D.s[on].min() if on.any() else _INF
     if first < 22.0:
       continue
     i = int(pool[k])
@@ -657,39 +744,68 @@ def _enter(D: _Drivers, L: roads.LaneTable, sources, rng, rate: float):
     D.born[i] = True
 
 
-def _step_peds(P: _Peds, D: _Drivers, walk_row, rng):
+def _step_peds(P: _Peds, D: _Drivers, walk_row, rng, decide: bool):
+  """One 0.1 s pedestrian step; who may start crossing and who is blocked is decided at 5 Hz."""
   if P.P == 0:
     return
   x, y, h = P.x, P.y, P.h
   if P.heading is None:
     P.heading = np.where(P.v_des > 0, h, P.stand_h)
-  ia = np.nonzero(D.active)[0]
-  vx, vy = D.x[ia], D.y[ia]
-  # Waiting crossers start on a walk phase when no vehicle is close.
-  if P.wait.any():
+    P.blocked = np.zeros(P.P, bool)
+  if decide:
+    ia = np.nonzero(D.active)[0]
+    vx, vy = D.x[ia], D.y[ia]
+    # Waiting crossers start on a walk phase when no vehicle is close.
     wi = np.nonzero(P.wait & P.active)[0]
     if len(wi):
-      dmin = np.hypot(x[wi, None] - vx[None, :], y[wi, None] - vy[None, :]).min(1) if len(ia) else np.full(len(wi), _INF)
-      ok = walk_row[P.path_cw[P.path[wi]]] & (dmin > 14.0) & (rng.random(len(wi)) < 0.3)
+      if len(ia):
+        d = np.sqrt((x[wi, None] - vx[None, :]) ** 2 + (y[wi, None] - vy[None, :]) ** 2)
+        clear = (d > 10.0 + 3.5 * D.v[ia][None, :]).all(1)
+      else:
+        clear = np.ones(len(wi), bool)
+      ok = walk_row[P.path_cw[P.path[wi]]] & clear & (rng.random(len(wi)) < 0.5)
       P.wait[wi[ok]] = False
-  # Anything just ahead (vehicles within a wider reach, other pedestrians close) stops a pedestrian.
-  ox = np.concatenate([vx, x[P.active]])
-  oy = np.concatenate([vy, y[P.active]])
-  reach = np.concatenate([np.full(len(ia), 4.0), np.full(int(P.active.sum()), 1.2)])
-  own = np.concatenate([-np.ones(len(ia), np.int64), np.nonzero(P.active)[0]])
-  c, s_ = np.cos(h), np.sin(h)
-  rx, ry = ox[None, :] - x[:, None], oy[None, :] - y[:, None]
-  dx = rx * c[:, None] + ry * s_[:, None]
-  dy = -rx * s_[:, None] + ry * c[:, None]
-  blocked = ((dx > 0.0) & (dx < reach[None, :] + P.v[:, None]) & (np.abs(dy) < 1.0)
-             & (own[None, :] != np.arange(P.P)[:, None])).any(1)
-  v_des = np.where(P.wait | blocked, 0.0, P.v_des)
-  acc = np.clip((v_des - P.v) / 0.5, -2.5, 1.0)
-  v_new = np.maximum(P.v + acc * DT, 0.0)
-  P.s = P.s + 0.5 * (P.v + v_new) * DT
-  P.v = v_new
-  P.active &= P.s < P.paths.length[P.path] - 0.05
-  moving = P.v_des > 0
-  dh = (np.where(moving, h, P.heading) - P.heading + np.pi) % (2 * np.pi) - np.pi
-  P.heading = P.heading + np.minimum(np.maximum(dh, -0.12), 0.12)
-  P.pose()
+    # Anything just ahead (vehicles within a wider reach, other pedestrians close) stops a pedestrian.
+    mv = np.nonzero(P.active & (P.v_des > 0) & ~P.wait)[0]
+    P.blocked[:] = False
+    if len(mv):
+      c, s_ = np.cos(h[mv]), np.sin(h[mv])
+      # Vehicles: would the pedestrian be inside a (0.7 m inflated) vehicle box 0.5 s + 0.8 m ahead?
+      near_v = ia[((x[mv, None] - D.x[ia][None, :]) ** 2 + (y[mv, None] - D.y[ia][None, :]) ** 2).min(0)
+                  < 20.0 ** 2] if len(ia) else ia
+      if len(near_v):
+        ia, vx, vy = near_v, D.x[near_v], D.y[near_v]
+        look = 0.8 + 0.5 * P.v[mv] + 0.4
+        qx, qy = x[mv] + c * look, y[mv] + s_ * look
+        vh = D.h[ia]
+        cv, sv = np.cos(vh), np.sin(vh)
+        sweep = 0.75 * D.v[ia][None, :]  # the box extended by the vehicle's next 1.5 s of travel
+        blocked_v = np.zeros(len(mv), bool)
+        for frac in (0.0, 1.0):
+          px_, py_ = x[mv] + (qx - x[mv]) * frac, y[mv] + (qy - y[mv]) * frac
+          rx, ry = px_[:, None] - vx[None, :], py_[:, None] - vy[None, :]
+          lon = rx * cv[None, :] + ry * sv[None, :] - sweep
+          lat = -rx * sv[None, :] + ry * cv[None, :]
+          blocked_v |= ((np.abs(lon) < D.length[ia][None, :] / 2 + 0.7 + sweep)
+                        & (np.abs(lat) < D.width[ia][None, :] / 2 + 0.7)).any(1)
+        P.blocked[mv] = blocked_v
+      pa = np.nonzero(P.active)[0]
+      rx, ry = x[pa][None, :] - x[mv, None], y[pa][None, :] - y[mv, None]
+      dx = rx * c[:, None] + ry * s_[:, None]
+      dy = -rx * s_[:, None] + ry * c[:, None]
+      P.blocked[mv] |= ((dx > 0.0) & (dx < 1.3 + P.v[mv, None]) & (np.abs(dy) < 0.9)
+                        & (pa[None, :] != mv[:, None])).any(1)
+  # Only walkers and crossers move (standers keep their pose).
+  m = P.movers
+  if len(m) == 0:
+    return
+  v_des = np.where(P.wait[m] | P.blocked[m], 0.0, P.v_des[m])
+  v = P.v[m]
+  acc = np.minimum(np.maximum((v_des - v) / 0.5, -2.5), 1.0)
+  v_new = np.maximum(v + acc * DT, 0.0)
+  P.s[m] += 0.5 * (v + v_new) * DT
+  P.v[m] = v_new
+  P.active[m] &= P.s[m] < P.paths.length[P.path[m]] - 0.05
+  dh = (h[m] - P.heading[m] + np.pi) % (2 * np.pi) - np.pi
+  P.heading[m] += np.minimum(np.maximum(dh, -0.12), 0.12)
+  P.pose(m)

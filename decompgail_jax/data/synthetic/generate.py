@@ -81,21 +81,28 @@ def _select_predict(tr, valid, sdc, rng):
   return list(zip(pick.tolist(), diff.tolist())), ooi
 
 
-def generate_scenario(seed: int, index: int, split: str = "train") -> bytes:
-  """Serialised `scenario_pb2.Scenario` bytes of one synthetic scenario."""
+def simulate_world(seed: int, index: int, split: str = "train", family: str | None = None):
+  """(rng, network, signal plan or None, local-frame Trajectories, SDC index) of one scenario.
+
+  `family` forces a road-network family (tests, pictures); by default it is drawn at random.
+  """
   if split not in _SPLIT_CODE:
     raise UserError(f"--split: unknown split {split!r} (expected one of {', '.join(SPLITS)})")
   rng = scenario_rng(seed, split, index)
   for _ in range(10):
-    net = roads.build_network(rng)
+    net = roads.build_network(rng, family)
     plan = sig.make_plan(net.lanes.group[net.controlled], net.lanes.arrow[net.controlled], rng) \
         if len(net.controlled) else None
     tr = behaviour.simulate(net, plan, rng, NUM_STEPS)
     sdc = _choose_sdc(tr, rng)
     if sdc is not None:
-      break
-  else:  # pragma: no cover - vanishingly rare
-    raise RuntimeError(f"scenario {split}/{index}: no vehicle valid at every step")
+      return rng, net, plan, tr, sdc
+  raise RuntimeError(f"scenario {split}/{index}: no vehicle valid at every step")  # pragma: no cover
+
+
+def generate_scenario(seed: int, index: int, split: str = "train", family: str | None = None) -> bytes:
+  """Serialised `scenario_pb2.Scenario` bytes of one synthetic scenario (of a random family unless given)."""
+  rng, net, plan, tr, sdc = simulate_world(seed, index, split, family)
   valid = tr.valid.copy()
   keep = np.zeros(len(valid), bool)
   keep[sdc] = True
@@ -273,3 +280,18 @@ def write_dataset(output: str, num_scenarios: int, seed: int, shards: int = 1, s
       pool.join()
     bar.close()
   return paths
+
+
+def ensure_datasets(cfg, progress: bool = True) -> dict:
+  """Generates every split of a `configs/synthetic.py` config whose shards are not all there yet.
+
+  Returns {split: [shard paths]}. Used by bin/demo to create data/synthetic/ on first run.
+  """
+  out = {}
+  for split, sc in cfg.splits.items():
+    paths = shard_paths(cfg.output, split, int(sc.shards))
+    if not all(os.path.isfile(p) for p in paths):
+      paths = write_dataset(cfg.output, int(sc.num_scenarios), int(cfg.seed), shards=int(sc.shards), split=split,
+                            workers=int(cfg.workers), progress=progress)
+    out[split] = paths
+  return out

@@ -49,7 +49,7 @@ class LaneTable:
     stop_ctrl: bool [L] (junction lane entered from a stop-sign approach).
     left_nb, right_nb: i32 [L] (same-direction neighbour, -1 none); no_change: bool [L].
     bike: bool [L]; exits: i32 [L, MAX_EXITS] (-1 padded); exit_w: f64 [L, MAX_EXITS] (route weights).
-    num_entries: i32 [L].
+    num_entries: i32 [L]; pred: i32 [L] (the single entry lane, -1 when none or several).
     conflict: i8 [L, L] (CONFLICT_* of lane a against lane b); zin, zout: f64 [L, L] (the arc
       interval of lane a that lane b's vehicles can occupy).
   """
@@ -77,6 +77,7 @@ class LaneTable:
   exits: np.ndarray
   exit_w: np.ndarray
   num_entries: np.ndarray
+  pred: np.ndarray
   conflict: np.ndarray
   zin: np.ndarray
   zout: np.ndarray
@@ -136,8 +137,9 @@ class _Map:
     self.next_junction = 0
 
   def lane(self, pts, lane_type=LANE_SURFACE, speed_mph=30.0, *, junction=-1, turn=TURN_STRAIGHT, prio=2.0,
-           group=-1, arrow=False, stop_ctrl=False, no_change=False, bike=False, spacing=geo.SPACING) -> int:
-    self.lanes.append(dict(pts=geo.resample(pts, spacing), lane_type=lane_type, speed_mph=float(speed_mph),
+           group=-1, arrow=False, stop_ctrl=False, no_change=False, bike=False, spacing=geo.SPACING,
+           uniform=False) -> int:
+    self.lanes.append(dict(pts=pts if uniform else geo.resample(pts, spacing), lane_type=lane_type, speed_mph=float(speed_mph),
                            junction=junction, turn=turn, prio=prio, group=group, arrow=arrow,
                            stop_ctrl=stop_ctrl, no_change=no_change, bike=bike))
     self.exits.append([])
@@ -230,18 +232,22 @@ def _corridor(m: _Map, rng) -> None:
   n_cut = int(rng.integers(1, 3))
   cuts = np.sort(rng.uniform(0.3, 0.7, n_cut)) if n_cut == 1 else np.sort(rng.uniform(0.2, 0.8, n_cut))
   idx = [0] + [int(c * (len(ref) - 1)) for c in cuts] + [len(ref) - 1]
-  segs = [ref[a:b + 1] for a, b in zip(idx[:-1], idx[1:])]
+  segs = list(zip(idx[:-1], idx[1:]))
+  # Offsets of the whole reference, then cut: consecutive lane segments share their end points exactly.
+  off_f = [geo.offset(ref, -(h + w * (j + 0.5))) for j in range(n_f)]
+  off_b = [geo.offset(ref, h + w * (j + 0.5)) for j in range(n_b)]
+  off_bf, off_bb = geo.offset(ref, -(h + w * n_f + bw / 2)), geo.offset(ref, h + w * n_b + bw / 2)
   fwd, bwd, bike_f, bike_b = [], [], [], []
-  for seg in segs:
-    f = [m.lane(geo.offset(seg, -(h + w * (j + 0.5))), ltype, speed) for j in range(n_f)]
-    b = [m.lane(geo.offset(seg, h + w * (j + 0.5))[::-1], ltype, speed) for j in range(n_b)]
+  for i0, i1 in segs:
+    f = [m.lane(o[i0:i1 + 1], ltype, speed) for o in off_f]
+    b = [m.lane(o[i0:i1 + 1][::-1], ltype, speed) for o in off_b]
     m.neighbours(f)
     m.neighbours(b)
     fwd.append(f)
     bwd.append(b)
     if bike:
-      bike_f.append(m.lane(geo.offset(seg, -(h + w * n_f + bw / 2)), LANE_BIKE, speed, bike=True))
-      bike_b.append(m.lane(geo.offset(seg, h + w * n_b + bw / 2)[::-1], LANE_BIKE, speed, bike=True))
+      bike_f.append(m.lane(off_bf[i0:i1 + 1], LANE_BIKE, speed, bike=True))
+      bike_b.append(m.lane(off_bb[i0:i1 + 1][::-1], LANE_BIKE, speed, bike=True))
   for k in range(len(segs) - 1):
     for j in range(n_f):
       m.link(fwd[k][j], fwd[k + 1][j])
@@ -291,13 +297,21 @@ def _corridor(m: _Map, rng) -> None:
     m.cw_group.append(-1)
     a, b = ref[i] - n * (wr + SIDEWALK_OFFSET), ref[i] + n * (wl + SIDEWALK_OFFSET)
     k = len(m.crosswalks) - 1
-    m.crossings.append((geo.resample(np.stack([a, b, b + t * 8.0]), 0.5), k))
-    m.crossings.append((geo.resample(np.stack([b, a, a - t * 8.0]), 0.5), k))
+    m.crossings.append((_crossing_path(a, b, t), k))
+    m.crossings.append((_crossing_path(b, a, -t), k))
   if speed <= 30 and not freeway and rng.random() < 0.25:
     i = int(np.searchsorted(cum, rng.uniform(0.25, 0.75) * cum[-1]))
     t = geo.unit(ref[i + 1] - ref[i - 1])
     n = geo.rot90(t)
     m.speed_bumps.append(geo.rect(ref[i] + n * (wl - wr) / 2, t, 3.5, wl + wr))
+
+
+def _crossing_path(pa, pb, out_dir) -> np.ndarray:
+  """Kerb pa across to kerb pb, then a rounded turn onto the sidewalk along out_dir (0.5 m spacing)."""
+  t = geo.unit(pb - pa)
+  turn = geo.bezier(pb - t * 1.5, t, pb + out_dir * 1.5, out_dir, 0.39, 24)
+  return geo.resample(np.concatenate([geo.straight(pa, pb - t * 1.5)[:-1], turn,
+                                      geo.straight(pb + out_dir * 1.5, pb + out_dir * 8.0)[1:]]), 0.5)
 
 
 def _static_spots(edge: np.ndarray, rng, k: int) -> np.ndarray:
@@ -307,7 +321,7 @@ def _static_spots(edge: np.ndarray, rng, k: int) -> np.ndarray:
   i = rng.integers(2, len(edge) - 2, k)
   t = edge[i + 1] - edge[i - 1]
   out = -geo.rot90(t / np.linalg.norm(t, axis=1, keepdims=True))
-  p = edge[i] + out * (SIDEWALK_OFFSET + 2.0)
+  p = edge[i] + out * (SIDEWALK_OFFSET + 3.4)
   return np.concatenate([p, rng.uniform(-np.pi, np.pi, (k, 1))], 1)
 
 
@@ -346,9 +360,9 @@ def _junction(m: _Map, rng, kind: str) -> None:
     u, n, w, h = a["u"], a["n"], a["w"], a["h"]
     p0, p1 = u * ms, u * a["R"]
     a["out"] = [m.lane(geo.straight(p0 - n * (h + w * (j + 0.5)), p1 - n * (h + w * (j + 0.5))), LANE_SURFACE,
-                       a["speed"]) for j in range(a["n_out"])]
+                       a["speed"], uniform=True) for j in range(a["n_out"])]
     a["in"] = [m.lane(geo.straight(p1 + n * (h + w * (j + 0.5)), p0 + n * (h + w * (j + 0.5))), LANE_SURFACE,
-                      a["speed"], no_change=(a["bay"] and j == 0)) for j in range(a["n_in"])]
+                      a["speed"], no_change=(a["bay"] and j == 0), uniform=True) for j in range(a["n_in"])]
     m.neighbours(a["out"])
     m.neighbours(a["in"])
     ref = geo.straight(p0, p1)
@@ -368,8 +382,8 @@ def _junction(m: _Map, rng, kind: str) -> None:
     m.cw_group.append((1 - a["r"]) if signal else -1)
     ci = len(m.crosswalks) - 1
     pa, pb = u * dc - n * (a["wr"] + SIDEWALK_OFFSET), u * dc + n * (a["wl"] + SIDEWALK_OFFSET)
-    m.crossings.append((geo.resample(np.stack([pa, pb, pb + u * 8.0]), 0.5), ci))
-    m.crossings.append((geo.resample(np.stack([pb, pa, pa + u * 8.0]), 0.5), ci))
+    m.crossings.append((_crossing_path(pa, pb, u), ci))
+    m.crossings.append((_crossing_path(pb, pa, u), ci))
     if k in stop_arms:
       m.stop_signs.append((u * (ms + 0.5) + n * (a["wl"] + 1.0), list(a["in"])))
   # Corners: arm k's left edge inward, a fillet, arm k+1's right edge outward (road on the left).
@@ -410,8 +424,12 @@ def _junction(m: _Map, rng, kind: str) -> None:
         prio = 1.0 if turn == TURN_LEFT else 2.0
       for li, lo in pairs:
         pin, pout = m.lanes[li]["pts"], m.lanes[lo]["pts"]
+        # Straight across the crosswalk, a curve between the corner mouths, straight to the lane.
         kk = 0.39 if turn != TURN_STRAIGHT else 0.33
-        pts = geo.bezier(pin[-1], pin[-1] - pin[-2], pout[0], pout[1] - pout[0], kk)
+        pa = pin[-1] - a["u"] * (ms - m_edge)
+        pb = pout[0] - b["u"] * (ms - m_edge)
+        pts = np.concatenate([geo.straight(pin[-1], pa)[:-1], geo.bezier(pa, -a["u"], pb, b["u"], kk),
+                              geo.straight(pb, pout[0])[1:]])
         c = m.lane(pts, LANE_SURFACE, min(a["speed"], b["speed"]), junction=junction, turn=turn, prio=prio,
                    group=(a["r"] if signal else -1), arrow=(signal and a["bay"] and turn == TURN_LEFT),
                    stop_ctrl=stop)
@@ -429,9 +447,15 @@ def _merge(m: _Map, rng) -> None:
   ltype = LANE_FREEWAY if freeway else LANE_SURFACE
   speed = float(rng.choice([55, 60, 65])) if freeway else float(rng.choice([40, 45]))
   ramp_speed = float(rng.choice([35, 40, 45])) if freeway else 35.0
-  x_m, lz = rng.uniform(-30, 50), 45.0
+  x_m = rng.uniform(-30, 50)
   ref = geo.straight((-length / 2, 0.0), (length / 2, 0.0), 0.5)
-  xs = [-length / 2, x_m - lz, x_m, length / 2]
+  y_r = -(h + w * (n_f - 0.5))
+  lr, dy = rng.uniform(110, 150), rng.uniform(20, 32)
+  ang0 = math.radians(rng.uniform(15, 22))
+  ramp = geo.resample(geo.bezier((x_m - lr, y_r - dy), geo.dir_of(ang0), (x_m, y_r), (1.0, 0.0), 0.4, 200), 0.5)
+  # The merge zone starts where the ramp is still a lane width and a metre clear of the main lane.
+  cut = int(np.nonzero(ramp[:, 1] <= y_r - (w + 1.0))[0][-1])
+  xs = [-length / 2, float(ramp[cut, 0]), x_m, length / 2]
   junction = m.new_junction()
   fwd = []
   for k in range(3):
@@ -450,12 +474,6 @@ def _merge(m: _Map, rng) -> None:
          for j in range(n_b)]
   m.neighbours(bwd)
   wr, wl = h + w * n_f, h + w * n_b
-  y_r = -(h + w * (n_f - 0.5))
-  lr, dy = rng.uniform(110, 150), rng.uniform(20, 32)
-  ang0 = math.radians(rng.uniform(15, 22))
-  ramp = geo.resample(geo.bezier((x_m - lr, y_r - dy), geo.dir_of(ang0), (x_m, y_r), (1.0, 0.0), 0.4, 200), 0.5)
-  cum = geo.arc_length(ramp)
-  cut = int(np.searchsorted(cum, cum[-1] - lz))
   r_up = m.lane(ramp[:cut + 1], ltype, ramp_speed)
   r_mg = m.lane(ramp[cut:], ltype, ramp_speed, junction=junction, prio=1.0, no_change=True)
   m.link(r_up, r_mg)
@@ -471,9 +489,12 @@ def _merge(m: _Map, rng) -> None:
     _cross_section_lines(m, ref, h, n_f, n_b, w)
   left_e, right_e = geo.offset(ramp, w / 2), geo.offset(ramp, -w / 2)
   g = int(np.argmax(left_e[:, 1] >= -wr))
-  piece1 = np.concatenate([geo.straight((-length / 2, -wr), (left_e[g, 0], -wr)), left_e[g - 1::-1]])
+  # The gore: along the main edge to the tip, then back up the ramp's left edge (the tip vertex is kept).
+  tip = np.array([left_e[g, 0], -wr])
+  back = geo.resample(np.concatenate([tip[None], left_e[g - 1::-1]]))
+  piece1 = np.concatenate([geo.straight((-length / 2, -wr), tip), back[1:]])
   piece2 = np.concatenate([right_e, geo.straight((x_m, -wr), (length / 2, -wr))[1:]])
-  m.edge(piece1)
+  m.edges.append((piece1, EDGE_BOUNDARY))
   m.edge(piece2)
   m.edge(geo.straight((length / 2, wl), (-length / 2, wl)))
   if not freeway:
@@ -494,11 +515,14 @@ def _lane_table(m: _Map, controlled: list[int]) -> LaneTable:
   exits = -np.ones((L, MAX_EXITS), np.int32)
   exit_w = np.zeros((L, MAX_EXITS))
   n_entries = np.zeros(L, np.int32)
+  pred = -np.ones(L, np.int32)
   for a, ex in enumerate(m.exits):
     for k, (b, wgt) in enumerate(ex[:MAX_EXITS]):
       exits[a, k] = b
       exit_w[a, k] = wgt
       n_entries[b] += 1
+      pred[b] = a
+  pred[n_entries != 1] = -1
   left_nb = -np.ones(L, np.int32)
   right_nb = -np.ones(L, np.int32)
   for r, l in m.left.items():
@@ -516,7 +540,7 @@ def _lane_table(m: _Map, controlled: list[int]) -> LaneTable:
                    group=get("group", np.int32), arrow=get("arrow", bool), signal_col=col,
                    stop_ctrl=get("stop_ctrl", bool), left_nb=left_nb, right_nb=right_nb,
                    no_change=get("no_change", bool), bike=get("bike", bool), exits=exits, exit_w=exit_w,
-                   num_entries=n_entries, conflict=conflict, zin=zin, zout=zout)
+                   num_entries=n_entries, pred=pred, conflict=conflict, zin=zin, zout=zout)
 
 
 def _conflicts(pts, length, junction_id, exits, close: float = 2.6, margin: float = 2.0):
@@ -543,20 +567,23 @@ def _conflicts(pts, length, junction_id, exits, close: float = 2.6, margin: floa
     flat = xy.reshape(-1, 2).astype(np.float32)
     d2 = (flat[:, None, 0] - flat[None, :, 0]) ** 2 + (flat[:, None, 1] - flat[None, :, 1]) ** 2
     near = (d2.reshape(J, P, J, P) < close * close).any(3)  # [J(a), P(a), J(b)]
-    for ia, a in enumerate(lanes):
-      for ib, b in enumerate(lanes):
-        if a == b or b in exits[a] or a in exits[b]:
-          continue
-        idx = np.nonzero(near[ia, :, ib])[0]
-        if idx.size == 0:
-          continue
-        if entries[a] & entries[b]:
-          conflict[a, b] = CONFLICT_DIVERGE
-          zin[a, b] = 0.0
-        else:
-          conflict[a, b] = CONFLICT_CROSS
-          zin[a, b] = max(arc[ia, idx[0]] - margin, 0.0)
-        zout[a, b] = min(arc[ia, idx[-1]] + margin, length[a])
+    has = near.any(1)  # [J, J]
+    first = np.argmax(near, axis=1)
+    last = P - 1 - np.argmax(near[:, ::-1, :], axis=1)
+    inc = np.zeros((J, L), bool)  # entry lanes of each junction lane
+    for i, l in enumerate(lanes):
+      inc[i, list(entries[l])] = True
+    shared = (inc.astype(np.int32) @ inc.T.astype(np.int32)) > 0
+    ex = np.zeros((J, J), bool)
+    for i, a in enumerate(lanes):
+      ex[i] = np.isin(lanes, exits[a])
+    has &= ~np.eye(J, dtype=bool) & ~ex & ~ex.T
+    ia, ib = np.nonzero(has)
+    A, B = lanes[ia], lanes[ib]
+    div = shared[ia, ib]
+    conflict[A, B] = np.where(div, CONFLICT_DIVERGE, CONFLICT_CROSS)
+    zin[A, B] = np.where(div, 0.0, np.maximum(arc[ia, first[ia, ib]] - margin, 0.0))
+    zout[A, B] = np.minimum(arc[ia, last[ia, ib]] + margin, length[A])
   return conflict, zin, zout
 
 
