@@ -1,0 +1,1 @@
+"""The SMART policy in Flax Linen: layers, map encoder, agent decoder, policy, presets."""

@@ -1,0 +1,45 @@
+"""Map encoder: map-token embeddings and self-attention over each token's K nearest map tokens.
+
+Runs once per scene (smart_catk.md 6.2, P19); its output is static for a whole rollout.
+"""
+from __future__ import annotations
+
+import flax.linen as nn
+import flax.struct
+import jax.numpy as jnp
+
+from decompgail_jax.models.graph import nearest, rel_pose
+from decompgail_jax.models.layers import FourierEmbedding, GraphAttention, MLPEmbedding, emb_init
+from decompgail_jax.models.presets import ModelConfig
+from decompgail_jax.tokens.map import MapTokens
+
+
+@flax.struct.dataclass
+class MapFeatures:
+  """Encoded map of one scene: feat f32 [M, H]; pos f32 [M, 2]; theta f32 [M]; mask bool [M]."""
+  feat: jnp.ndarray
+  pos: jnp.ndarray
+  theta: jnp.ndarray
+  mask: jnp.ndarray
+
+
+class MapEncoder(nn.Module):
+  cfg: ModelConfig
+
+  @nn.compact
+  def __call__(self, tokens: MapTokens, deterministic: bool = True) -> MapFeatures:
+    c = self.cfg
+    H = c.hidden_dim
+    x = MLPEmbedding(H, c.mlp_embed_width, name="shape_emb")(tokens.shape)
+    x = x + nn.Embed(c.num_point_types, H, embedding_init=emb_init, name="point_type_emb")(tokens.point_type)
+    x = x + nn.Embed(c.num_polygon_types, H, embedding_init=emb_init, name="pl_type_emb")(tokens.pl_type)
+    x = x + nn.Embed(c.num_light_types, H, embedding_init=emb_init, name="light_emb")(tokens.light)
+    M = tokens.pos.shape[0]
+    allowed = tokens.mask[None, :] & ~jnp.eye(M, dtype=bool)
+    nbr, mask = nearest(tokens.pos, tokens.pos, allowed, c.k_map_map, c.pl2pl_radius)
+    rel = rel_pose(tokens.pos[nbr], tokens.theta[nbr], tokens.pos[:, None], tokens.theta[:, None])
+    r = FourierEmbedding(H, 3, c.num_freq_bands, name="r_map_map")(rel)
+    for l in range(c.num_map_layers):
+      x = GraphAttention(H, c.num_heads, c.head_dim, c.dropout, bipartite=False, name=f"map_attn_{l}")(
+          x, x, nbr, r, mask, deterministic)
+    return MapFeatures(feat=x, pos=tokens.pos, theta=tokens.theta, mask=tokens.mask)

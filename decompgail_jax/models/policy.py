@@ -1,0 +1,100 @@
+"""The SMART policy as one Linen module with pure `init` / `apply` and three entry points.
+
+  model = SmartPolicy(ModelConfig.from_config(config.model))
+  params = model.init(key, map_tokens, agent_inputs)                 # one scene; vmap for batches
+  mf = model.apply(params, map_tokens, method=SmartPolicy.encode_map)   # once per scene
+  out = model.apply(params, mf, agent_inputs, method=SmartPolicy.forward)  # teacher forcing
+  out, cache = model.apply(params, mf, cache, step_inputs, method=SmartPolicy.step)  # rollouts
+
+Everything is per scene (no batch axis): callers `jax.vmap` over scenes with params unmapped.
+Dropout / hist-drop run when `deterministic=False` and need `rngs={'dropout': key}`.
+"""
+from __future__ import annotations
+
+import flax
+import flax.linen as nn
+import flax.traverse_util
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from decompgail_jax.models.agent_decoder import (AgentDecoder, AgentInputs, AgentStepInputs, DecoderCache,
+                                                 DecoderOutput, cache_from_output, init_cache)
+from decompgail_jax.models.map_encoder import MapEncoder, MapFeatures
+from decompgail_jax.models.presets import ModelConfig
+from decompgail_jax.tokens.agent import AgentTokens, VocabTable, token_box_features
+from decompgail_jax.tokens.map import MapTokens
+
+__all__ = ["SmartPolicy", "AgentInputs", "AgentStepInputs", "DecoderCache", "DecoderOutput", "MapFeatures",
+           "agent_inputs", "step_inputs", "init_cache", "cache_from_output", "fast_init"]
+
+
+class SmartPolicy(nn.Module):
+  cfg: ModelConfig
+
+  def setup(self):
+    self.map_encoder = MapEncoder(self.cfg, name="map_encoder")
+    self.decoder = AgentDecoder(self.cfg, name="agent_decoder")
+
+  def __call__(self, map_tokens: MapTokens, agents: AgentInputs, deterministic: bool = True) -> DecoderOutput:
+    """Map encoding + teacher-forced forward (the `init` entry point)."""
+    return self.forward(self.encode_map(map_tokens, deterministic), agents, deterministic)
+
+  def encode_map(self, map_tokens: MapTokens, deterministic: bool = True) -> MapFeatures:
+    """Map features f32 [M, H] (with the tokens' poses and mask); run once per scene."""
+    return self.map_encoder(map_tokens, deterministic)
+
+  def forward(self, map_feats: MapFeatures, agents: AgentInputs, deterministic: bool = True) -> DecoderOutput:
+    """Teacher-forced over T token steps: logits [A, T, V] (position t -> token t+1), values, features."""
+    return self.decoder(map_feats, agents, deterministic)
+
+  def step(self, map_feats: MapFeatures, cache: DecoderCache, new: AgentStepInputs,
+           deterministic: bool = True) -> tuple[DecoderOutput, DecoderCache]:
+    """One incremental token step: logits [A, V], value [A], features [L, A, H], and the new cache."""
+    return self.decoder.step(map_feats, cache, new, deterministic)
+
+
+def agent_inputs(tokens: AgentTokens, table: VocabTable, shape, pos=None, heading=None, valid=None,
+                 idx=None) -> AgentInputs:
+  """Decoder inputs from tokenized agents (defaults) or from rolled-out poses / indices [A, T]."""
+  idx = tokens.idx if idx is None else idx
+  t = jnp.broadcast_to(tokens.agent_type[:, None], idx.shape)
+  return AgentInputs(pos=tokens.pos if pos is None else pos, heading=tokens.heading if heading is None else heading,
+                     valid=tokens.valid if valid is None else valid, token_box=token_box_features(table, t, idx),
+                     agent_type=tokens.agent_type, shape=shape.astype(jnp.float32))
+
+
+def step_inputs(table: VocabTable, agent_type, idx, pos, heading, valid) -> AgentStepInputs:
+  """One step's inputs: the chosen token idx [A] (ending at pos [A, 2], heading [A]) and validity [A]."""
+  return AgentStepInputs(pos=pos, heading=heading, valid=valid, token_box=token_box_features(table, agent_type, idx))
+
+
+def _leaf_init(path: tuple[str, ...], shape, rng: np.random.Generator) -> np.ndarray:
+  """The reference init by parameter role (layers.py): Xavier-uniform kernels, N(0, 0.02^2)
+  embeddings and Fourier frequencies, unit LN scales, zero biases."""
+  name = path[-1]
+  if name in ("bias", "b1", "b2", "ln_bias"):
+    return np.zeros(shape, np.float32)
+  if name in ("scale", "ln_scale"):
+    return np.ones(shape, np.float32)
+  if name in ("embedding", "freqs"):
+    return rng.normal(0.0, 0.02, shape).astype(np.float32)
+  if name in ("kernel", "w1", "w2"):
+    fan_in, fan_out = shape[-2], shape[-1]
+    lim = np.sqrt(6.0 / (fan_in + fan_out))
+    return rng.uniform(-lim, lim, shape).astype(np.float32)
+  raise ValueError(f"no init rule for parameter {'/'.join(path)}")
+
+
+def fast_init(model: SmartPolicy, seed: int, map_tokens: MapTokens, agents: AgentInputs) -> dict:
+  """Parameters with `model.init`'s structure and distributions, drawn with numpy from `seed`.
+
+  `model.init` under jit spends tens of seconds compiling ~200 random-number kernels on CPU; this
+  only traces shapes (`jax.eval_shape`) and is ready in about a second. Not bitwise equal to
+  `model.init` (different generator); deterministic given the seed.
+  """
+  shapes = jax.eval_shape(model.init, jax.random.key(0), map_tokens, agents)
+  rng = np.random.default_rng(seed)
+  flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(shapes))
+  out = {k: jnp.asarray(_leaf_init(k, v.shape, rng)) for k, v in sorted(flat.items())}
+  return flax.traverse_util.unflatten_dict(out)

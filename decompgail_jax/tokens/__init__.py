@@ -1,0 +1,1 @@
+"""Motion tokens (agent vocabulary, tokenization, detokenization) and map-token features."""
