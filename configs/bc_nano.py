@@ -6,6 +6,7 @@ CACHE_ROOT holds `training/` and `validation/` caches written by bin/preprocess.
 `:CACHE_ROOT,tiny` / `,mini` pick another model preset. Everything is overridable, e.g.
 `train.global_batch=32 train.grad_accum_steps=2 train.num_steps=20000`.
 """
+import importlib.resources
 import os
 
 import ml_collections
@@ -21,6 +22,13 @@ def get_config(arg=None):
   c = ml_collections.ConfigDict()
   c.data = default_data_config()
   c.tokens = tokens_config()
+  # The committed vocabulary of the synthetic world (bin/build_vocab on the 400-scene training split:
+  #   bin/build_vocab --cache data/cache/training --output decompgail_jax/assets/vocab_synthetic.npz \
+  #     tokens.tolerance.ped=0.02 tokens.tolerance.cyc=0.03
+  # synthetic pedestrians and cyclists move too smoothly to fill 2048 disks at 0.05 m).
+  c.tokens.tolerance.ped = 0.02
+  c.tokens.tolerance.cyc = 0.03
+  c.tokens.vocab_path = str(importlib.resources.files("decompgail_jax") / "assets" / "vocab_synthetic.npz")
   c.model = model_config(preset or "nano")
   c.model.vocab_size = c.tokens.vocab_size
   c.train = default_train_config()
