@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from decompgail_jax.data.scenario import parse_scenario
-from decompgail_jax.data.synthetic import generate, signals, stats
+from decompgail_jax.data.synthetic import behaviour, generate, signals, stats
 from decompgail_jax.data.synthetic.roads import FAMILIES
 
 
@@ -29,8 +29,9 @@ def test_vehicle_kinematics_in_human_ranges(sample):
 def test_no_expert_collisions_or_offroad(sample):
   for sc in sample:
     coll, pairs = stats.collisions(sc)
+    # No two valid boxes overlap, whatever their types (vehicles, pedestrians, cyclists, objects).
+    assert pairs == [], sc.scenario_id
     veh = sc.tracks.object_type == 1
-    assert not [(a, b, t) for a, b, t in pairs if veh[a] and veh[b]], sc.scenario_id
     vi = np.nonzero(veh)[0]
     assert not stats.offroad(sc, vi).any(), sc.scenario_id
 
@@ -90,3 +91,28 @@ def test_box_overlap_golden():
   assert pair(1.9, 0.0) and not pair(2.1, 0.0)
   assert pair(2.3, np.pi / 4)      # 2.3 - 1.414 = 0.886 < 1
   assert not pair(2.5, np.pi / 4)  # 2.5 - 1.414 = 1.086 > 1
+
+
+def test_box_overlap_matches_corner_sat():
+  # The simulator's closed-form separating-axis test agrees with the corner-based one of the stats.
+  rng = np.random.default_rng(0)
+  a = [rng.uniform(-3, 3, 500), rng.uniform(-3, 3, 500), rng.uniform(-4, 4, 500), rng.uniform(0.5, 8, 500),
+       rng.uniform(0.5, 3, 500)]
+  b = [rng.uniform(-3, 3, 500), rng.uniform(-3, 3, 500), rng.uniform(-4, 4, 500), rng.uniform(0.5, 8, 500),
+       rng.uniform(0.5, 3, 500)]
+  ref = stats._sat_overlap(stats.box_corners(*a), stats.box_corners(*b))
+  np.testing.assert_array_equal(behaviour._box_overlap(*a, *b), ref)
+  assert 0.2 < ref.mean() < 0.8  # both outcomes are exercised
+
+
+def test_truncate_overlaps_ends_the_mover_at_its_first_overlap():
+  # A parked car (kind 1) at x = 0 and a driver (kind 0) moving +1 m per step from x = -10: 4.5 x 2 m boxes
+  # (+0.1 m margin) touch once the centres are 4.6 m apart, i.e. at x = -4.5 (step 6, -10 + 6 > -4.6).
+  T = 12
+  x = np.stack([np.zeros(T), -10.0 + np.arange(T)])
+  y, h = np.zeros((2, T)), np.zeros((2, T))
+  valid = np.ones((2, T), bool)
+  n = behaviour._truncate_overlaps(x, y, h, np.array([4.5, 4.5]), np.array([2.0, 2.0]), valid,
+                                   np.array([behaviour.KIND_PARKED, behaviour.KIND_DRIVER]))
+  assert n == 1
+  assert valid[0].all() and valid[1, :6].all() and not valid[1, 6:].any()

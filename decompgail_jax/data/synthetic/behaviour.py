@@ -13,6 +13,11 @@ anticipated. Lateral: a pure-pursuit law on the Frenet offset with rate-limited 
 (kinematic: no turning in place), so lane changes (MOBIL) are smooth. Small OU noise on
 acceleration and on the lateral target gives human jitter. Pedestrians walk along sidewalk paths or
 cross at crosswalks on walk phases, yielding to anything just ahead of them.
+
+Stepping: the world advances in blocks of DECIDE_EVERY steps. Decisions are taken at the start of a
+block; within it only the lateral recurrence runs step by step, and all poses of the block are
+looked up at once. Initial drivers placed too close are dropped, and a final pass ends any track
+whose box would overlap another's (rare; counted in `trace["truncated"]`), so logs are overlap-free.
 """
 from __future__ import annotations
 
@@ -27,7 +32,8 @@ from decompgail_jax.data.synthetic import signals as sig
 
 DT = 0.1
 ROUTE = 6  # lanes kept ahead in a route
-DECIDE_EVERY = 4  # perception / decision period in steps (0.4 s, a human reaction time)
+DECIDE_EVERY = 5  # perception / decision period in steps (0.5 s, a human reaction time)
+MOBIL_EVERY = 10  # lane-change decisions and new entries, after the last step of every other block
 KIND_DRIVER, KIND_PARKED, KIND_PED, KIND_STATIC = 0, 1, 2, 3
 TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST, TYPE_OTHER = 1, 2, 3, 4
 MAX_TRACKS = 128
@@ -95,6 +101,7 @@ class _Drivers:
     n0 = len(lane)
     N = n0 + n_pool
     self.N, self.lanes, self.rng = N, lanes, rng
+    self._opt_cache = {}
     self.typ = np.concatenate([typ, np.full(n_pool, TYPE_VEHICLE)]).astype(np.int32)
     cyc = self.typ == TYPE_CYCLIST
     L, W, H = _vehicle_dims(rng, N)
@@ -118,6 +125,7 @@ class _Drivers:
     # Dynamic state.
     self.route = -np.ones((N, ROUTE), np.int64)
     self.cum = np.full((N, ROUTE), _INF)
+    self.cap = np.full((N, ROUTE), _INF)  # desired-speed cap on each route lane (limits, curves; m/s)
     self.s = np.zeros(N)
     self.s[:n0] = s
     self.d = rng.normal(0.0, 0.12, N)
@@ -142,27 +150,46 @@ class _Drivers:
     for i in range(n0):
       self.set_route(i, int(lane[i]))
 
+  def _options(self, lane: int, cyclist: bool):
+    """(exit lanes, cumulative route weights) of a lane as Python lists (cyclists avoid left turns)."""
+    key = (lane, cyclist)
+    opt = self._opt_cache.get(key)
+    if opt is None:
+      L = self.lanes
+      ex = [int(e) for e in L.exits[lane] if e >= 0]
+      w = [float(x) for e, x in zip(L.exits[lane], L.exit_w[lane]) if e >= 0]
+      if cyclist:
+        keep = [L.turn[e] != roads.TURN_LEFT for e in ex]
+        if any(keep):
+          ex = [e for e, k in zip(ex, keep) if k]
+          w = [x for x, k in zip(w, keep) if k]
+      opt = (ex, list(np.cumsum(w)) if w else [])
+      self._opt_cache[key] = opt
+    return opt
+
   def walk(self, lane: int, k: int, cyclist: bool) -> list[int]:
-    L = self.lanes
+    """A random route of up to k lanes from `lane`, exits drawn by their weights."""
     out = [lane]
     while len(out) < k:
-      ex, w = L.exits[out[-1]], L.exit_w[out[-1]].copy()
-      ok = ex >= 0
-      if cyclist and (ok & (L.turn[np.maximum(ex, 0)] != roads.TURN_LEFT)).any():
-        ok &= L.turn[np.maximum(ex, 0)] != roads.TURN_LEFT
-      if not ok.any():
+      ex, cum = self._options(out[-1], cyclist)
+      if not ex:
         break
-      w = np.where(ok, w, 0.0)
-      j = int(np.searchsorted(np.cumsum(w), self.rng.random() * w.sum(), side="right"))
-      out.append(int(ex[min(j, len(ex) - 1)]))
+      u = self.rng.random() * cum[-1]
+      out.append(next((e for e, c in zip(ex, cum) if c > u), ex[-1]))
     return out
 
   def set_route(self, i: int, lane: int):
-    r = self.walk(lane, ROUTE, self.typ[i] == TYPE_CYCLIST)
+    r = self.walk(lane, ROUTE, bool(self.typ[i] == TYPE_CYCLIST))
     self.route[i] = -1
     self.route[i, :len(r)] = r
     self.cum[i] = _INF
     self.cum[i, :len(r)] = np.concatenate([[0.0], np.cumsum(self.lanes.length[r[:-1]])])
+    L = self.lanes
+    cap = np.minimum(L.v_cap[r] * math.sqrt(self.alat[i]), L.speed_mph[r] * 0.44704 * self.v0f[i])
+    if self.typ[i] == TYPE_CYCLIST:
+      cap = np.minimum(cap, self.v_bike[i])
+    self.cap[i] = _INF
+    self.cap[i, :len(r)] = cap
 
   def advance(self, idx: np.ndarray):
     """Moves drivers idx to the next lane of their routes (routes reach a dead end within ROUTE lanes)."""
@@ -172,6 +199,8 @@ class _Drivers:
     self.route[idx, -1] = -1
     self.cum[idx, :-1] = self.cum[idx, 1:] - old_len[:, None]
     self.cum[idx, -1] = _INF
+    self.cap[idx, :-1] = self.cap[idx, 1:]
+    self.cap[idx, -1] = _INF
     self.chg[idx] = False
 
 
@@ -314,40 +343,41 @@ def simulate(net: roads.Network, plan: sig.SignalPlan | None, rng: np.random.Gen
   D = _Drivers(L, rng, lane0, s0, typ0, n_pool)
   P = _Peds(net, rng, min(n_walk, 30), min(n_stand, 30 - min(n_walk, 30)), max(0, n_ped - n_walk - n_stand))
   N = D.N
-  rate = rng.uniform(0.05, 0.35) * (3 - density) / 2 + 0.05
+  rate = (rng.uniform(0.05, 0.35) * (3 - density) / 2 + 0.05) * MOBIL_EVERY / 10  # entries per source per second
   _update_pose(D, L)
+  _drop_spawn_overlaps(D, len(lane0))
 
-  rec = {k: np.zeros((num_steps, N + P.P)) for k in ("x", "y", "h", "v")}
-  rec_valid = np.zeros((num_steps, N + P.P), bool)
-  idsN = np.arange(N)
-  first = True
-  for t in range(T_sim):
-    st_row = sig_states[t]
-    if first or t % DECIDE_EVERY == 0:
-      _perceive(D, L, st_row, t, P)
-      _control(D, first, rng)
-    _integrate(D, L)
-    first = False
-    if t % 10 == 0:
-      _mobil(D, L)
-      _enter(D, L, net.sources, rng, rate)
-      _update_pose(D, L)
-    _step_peds(P, D, walk[t], rng, t % DECIDE_EVERY == 0)
-    if t >= warmup:
-      k = t - warmup
-      if trace is not None:
-        for name in ("s", "d", "psi", "v", "gap_l", "gap_o"):
+  rec = {k: np.zeros((T_sim, N + P.P)) for k in ("x", "y", "h", "v")}
+  rec_valid = np.zeros((T_sim, N + P.P), bool)
+  if P.P:
+    P.heading = np.where(P.v_des > 0, P.h, P.stand_h)
+    P.blocked = np.zeros(P.P, bool)
+  # Blocks of DECIDE_EVERY steps: decisions start a block, MOBIL / entries end every other one.
+  for t0, t1 in _blocks(T_sim):
+    K = t1 - t0
+    decide = t0 % DECIDE_EVERY == 0
+    if decide:
+      _perceive(D, L, sig_states[t0], t0, P)
+      _control(D, t0 == 0, rng)
+    blk = _integrate_block(D, L, K)
+    mob = t1 % MOBIL_EVERY == 0
+    if decide and P.P:
+      _peds_decide(P, blk.act[0], blk.x[0], blk.y[0], blk.h[0], blk.v[0], D.length, D.width, walk[t0], rng)
+    if mob:
+      _mobil_enter(D, L, net.sources, rng, rate, blk)
+    if P.P:
+      _peds_move(P, K, rec["x"][t0:t1, N:], rec["y"][t0:t1, N:], rec["h"][t0:t1, N:], rec["v"][t0:t1, N:],
+                 rec_valid[t0:t1, N:])
+    rec["x"][t0:t1, :N], rec["y"][t0:t1, :N], rec["h"][t0:t1, :N] = blk.x, blk.y, blk.h
+    rec["v"][t0:t1, :N], rec_valid[t0:t1, :N] = blk.v, blk.act
+    if trace is not None:
+      for r in range(max(t0, warmup) - t0, K):
+        for name in ("s", "d", "psi", "v", "lane"):
+          trace.setdefault(name, []).append(getattr(blk, name)[r])
+        for name in ("gap_l", "gap_o"):
           trace.setdefault(name, []).append(getattr(D, name).copy())
-        trace.setdefault("lane", []).append(D.route[:, 0].copy())
-      if P.P:
-        rec["x"][k] = np.concatenate([D.x, P.x])
-        rec["y"][k] = np.concatenate([D.y, P.y])
-        rec["h"][k] = np.concatenate([D.h, P.heading])
-        rec["v"][k] = np.concatenate([D.v, P.v])
-        rec_valid[k] = np.concatenate([D.active, P.active])
-      else:
-        rec["x"][k], rec["y"][k], rec["h"][k], rec["v"][k], rec_valid[k] = D.x, D.y, D.h, D.v, D.active
-  del idsN
+  rec = {k: a[warmup:] for k, a in rec.items()}
+  rec_valid = rec_valid[warmup:]
   # Assemble: drivers, pedestrians, parked vehicles, static objects.
   K, Q = len(parked), len(statics)
   pL, pW, pH = _vehicle_dims(rng, K)
@@ -376,11 +406,86 @@ def simulate(net: roads.Network, plan: sig.SignalPlan | None, rng: np.random.Gen
                           np.full(Q, TYPE_OTHER)]).astype(np.int32)
   kind = np.concatenate([np.full(N, KIND_DRIVER), np.full(P.P, KIND_PED), np.full(K, KIND_PARKED),
                          np.full(Q, KIND_STATIC)]).astype(np.int32)
+  # Last resort: a track whose box would overlap another's ends (the WOMD way: it leaves / is occluded).
+  if trace is not None:
+    trace["truncated"] = []
+  _truncate_overlaps(x, y, hd, length, width, valid, kind, trace)
   z = ~valid
   for arr in (x, y, hd, vx, vy):
     arr[z] = 0.0
   return Trajectories(x=x, y=y, heading=hd, vx=vx, vy=vy, valid=valid, length=length, width=width, height=height,
                       object_type=otype, kind=kind)
+
+
+def _box_overlap(x1, y1, h1, l1, w1, x2, y2, h2, l2, w2):
+  """bool [K]: do oriented boxes 1 and 2 (arrays [K]) overlap? Separating axes: the 4 box axes."""
+  dx, dy = x2 - x1, y2 - y1
+  c1, s1, c2, s2 = np.cos(h1), np.sin(h1), np.cos(h2), np.sin(h2)
+  cd = np.abs(c1 * c2 + s1 * s2)  # |cos(h1 - h2)|
+  sd = np.abs(s1 * c2 - c1 * s2)  # |sin(h1 - h2)|
+  sep = np.abs(dx * c1 + dy * s1) > l1 / 2 + (l2 * cd + w2 * sd) / 2
+  sep |= np.abs(-dx * s1 + dy * c1) > w1 / 2 + (l2 * sd + w2 * cd) / 2
+  sep |= np.abs(dx * c2 + dy * s2) > l2 / 2 + (l1 * cd + w1 * sd) / 2
+  sep |= np.abs(-dx * s2 + dy * c2) > w2 / 2 + (l1 * sd + w1 * cd) / 2
+  return ~sep
+
+
+def _truncate_overlaps(x, y, h, length, width, valid, kind, trace=None, margin: float = 0.1) -> int:
+  """Ends tracks (valid = False from the first overlap on) until no two valid boxes overlap; in place.
+
+  Boxes are grown by `margin` m so the check also holds after the float32 rounding of the protos.
+  Of an overlapping pair the moving agent (driver, pedestrian) with fewer valid steps ends; parked
+  vehicles and static objects are scenery and stay. Returns the number of tracks ended.
+  """
+  A, T = valid.shape
+  Lm, Wm = length + margin, width + margin
+  rad = np.hypot(Lm, Wm) / 2
+  big = np.where(valid, 0.0, np.inf)
+  lo_x, hi_x = (x + big).min(1) - rad, (x - big).max(1) + rad
+  lo_y, hi_y = (y + big).min(1) - rad, (y - big).max(1) + rad
+  iu, ju = np.triu_indices(A, 1)
+  m = (lo_x[iu] < hi_x[ju]) & (lo_x[ju] < hi_x[iu]) & (lo_y[iu] < hi_y[ju]) & (lo_y[ju] < hi_y[iu])
+  m &= ~((kind[iu] >= KIND_PARKED) & (kind[iu] != KIND_PED) & (kind[ju] >= KIND_PARKED) & (kind[ju] != KIND_PED))
+  iu, ju = iu[m], ju[m]
+  ended = 0
+  for _ in range(64):
+    near = valid[iu] & valid[ju] & (np.hypot(x[iu] - x[ju], y[iu] - y[ju]) < (rad[iu] + rad[ju])[:, None])
+    p, t = np.nonzero(near)
+    if len(p) == 0:
+      return ended
+    a, b = iu[p], ju[p]
+    hit = _box_overlap(x[a, t], y[a, t], h[a, t], Lm[a], Wm[a], x[b, t], y[b, t], h[b, t], Lm[b], Wm[b])
+    if not hit.any():
+      return ended
+    k = np.nonzero(hit)[0]
+    k = k[np.argmin(t[k])]  # the earliest overlap first; the others are re-checked
+    a, b, t0 = int(a[k]), int(b[k]), int(t[k])
+    mover = lambda i: kind[i] in (KIND_DRIVER, KIND_PED)
+    if mover(a) != mover(b):
+      victim = a if mover(a) else b
+    else:
+      victim = a if (valid[a].sum(), a) < (valid[b].sum(), b) else b
+    valid[victim, t0:] = False
+    ended += 1
+    if trace is not None:
+      trace["truncated"].append((victim, a + b - victim, t0))
+  raise RuntimeError("overlapping tracks could not be resolved")  # pragma: no cover
+
+
+def _drop_spawn_overlaps(D: _Drivers, n0: int, gap: float = 1.0, side: float = 0.2):
+  """Initial drivers whose boxes (grown by `gap` m front and back, `side` m sideways) overlap: the later ones go.
+
+  Spawn spacing does not know the vehicle lengths, so two long vehicles can be placed too close.
+  """
+  i, j = np.triu_indices(n0, 1)
+  rad = np.hypot(D.length + 2 * gap, D.width + 2 * side) / 2
+  near = np.hypot(D.x[i] - D.x[j], D.y[i] - D.y[j]) < rad[i] + rad[j]
+  i, j = i[near], j[near]
+  Lg, Wg = D.length + 2 * gap, D.width + 2 * side
+  hit = _box_overlap(D.x[i], D.y[i], D.h[i], Lg[i], Wg[i], D.x[j], D.y[j], D.h[j], Lg[j], Wg[j])
+  for a, b in zip(i[hit].tolist(), j[hit].tolist()):
+    if D.active[a] and D.active[b]:
+      D.active[b] = False
 
 
 def _route_pose(D: _Drivers, L: roads.LaneTable, idx: np.ndarray, ahead: float):
@@ -465,10 +570,7 @@ def _perceive(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds):
   D.c_prev = c.copy()
 
   # --- Desired speed: lane speed limits and anticipated curve caps along the route.
-  rlanes = np.maximum(D.route, 0)
-  cap = np.where(D.route >= 0, np.minimum(L.v_cap[rlanes] * np.sqrt(D.alat[:, None]),
-                                          L.speed_mph[rlanes] * 0.44704 * D.v0f[:, None]), _INF)
-  cap[D.typ == TYPE_CYCLIST] = np.minimum(cap[D.typ == TYPE_CYCLIST], D.v_bike[D.typ == TYPE_CYCLIST, None])
+  cap = D.cap
   dist_k = np.maximum(D.cum - s[:, None], 0.0)
   dist_k[:, 0] = 0.0
   v0 = np.sqrt(cap ** 2 + 2.0 * D.b[:, None] * dist_k).min(1)
@@ -485,8 +587,9 @@ def _perceive(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds):
   D.amber_go = np.where(new_amber, v * v / (2.0 * np.maximum(gline, 0.1)) > D.bdil, D.amber_go & amber)
   D.amber_dec = amber
   before = gline > -0.6
-  # A slow vehicle whose bumper overshot the line but whose centre has not reached the stop point waits.
-  creep = red & (Dj > 0.0) & (v < 3.0)
+  # A slow vehicle whose bumper overshot the line but whose centre has not reached the stop point waits
+  # (on red, and on an amber it did not decide to run).
+  creep = (red | (amber & ~D.amber_go)) & (Dj > 0.0) & (v < 3.0)
   stop_sig = has_sig & ((before & (red | (amber & ~D.amber_go))) | creep)
   stop_ctrl = (c >= 0) & L.stop_ctrl[cc] & before & ~D.released
   at_line = stop_ctrl & (gline < 3.0) & (v < 0.3)
@@ -495,7 +598,8 @@ def _perceive(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds):
   D.released |= rel
   D.commit_t = np.where(rel, float(t), D.commit_t)
   stop_ctrl &= ~rel
-  gap_o = np.where(stop_sig | stop_ctrl, np.maximum(gline, 0.0) + D.s0, _INF)
+  # The command is held for a decision period: aim short by the distance covered in half of it.
+  gap_o = np.where(stop_sig | stop_ctrl, np.maximum(gline - v * (0.5 * DECIDE_EVERY * DT), 0.0) + D.s0, _INF)
 
   # --- Junction conflicts among drivers near a junction.
   committed = np.where(has_sig, (st == sig.GO) | (st == sig.ARROW_GO) | (amber & D.amber_go) | ~before,
@@ -535,18 +639,20 @@ def _perceive(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds):
   jn = np.nonzero((c >= 0) & (Dj < 15.0))[0]
   if len(jn) > 1:
     reach = 1.5 + 1.0 * v[jn]
+    xj, yj = D.x[jn], D.y[jn]
     ch, sh = np.cos(D.h[jn]), np.sin(D.h[jn])
     hj, wj = half[jn], D.width[jn] / 2
-    hit_d = np.full(len(jn), _INF)
-    for frac in (1.0, 0.5, 0.0):
-      dist = hj + frac * reach
-      qx, qy = D.x[jn] + ch * dist, D.y[jn] + sh * dist
-      rx, ry = qx[:, None] - D.x[jn][None, :], qy[:, None] - D.y[jn][None, :]
-      lon = rx * ch[None, :] + ry * sh[None, :]
-      lat = -rx * sh[None, :] + ry * ch[None, :]
-      inside = (np.abs(lon) < hj[None, :] + 0.3) & (np.abs(lat) < wj[None, :] + wj[:, None] + 0.3)
-      np.fill_diagonal(inside, False)
-      hit_d = np.where(inside.any(1), frac * reach, hit_d)
+    # Probes at the bumper and 0.5 / 1.0 reach ahead of it, all at once: [3 probes, n probing, n others].
+    fr = np.array([0.0, 0.5, 1.0])[:, None]
+    dist = hj[None, :] + fr * reach[None, :]
+    rx = (xj + ch * dist)[:, :, None] - xj[None, None, :]
+    ry = (yj + sh * dist)[:, :, None] - yj[None, None, :]
+    lon = rx * ch + ry * sh
+    lat = ry * ch - rx * sh
+    inside = (np.abs(lon) < hj + 0.3) & (np.abs(lat) < (wj[None, :] + wj[:, None] + 0.3))
+    inside[:, np.arange(len(jn)), np.arange(len(jn))] = False
+    any_in = inside.any(2)  # [3, n]
+    hit_d = np.where(any_in[0], 0.0, np.where(any_in[1], 0.5 * reach, np.where(any_in[2], reach, _INF)))
     gap_o[jn] = np.minimum(gap_o[jn], np.where(hit_d < _INF, np.maximum(hit_d - 0.3, 0.0) + D.s0[jn], _INF))
   use_div = gap_div < gap_l
   gap_l = np.where(use_div, gap_div, gap_l)
@@ -603,41 +709,85 @@ def _control(D: _Drivers, first: bool, rng):
   D.wander += -D.wander * period / 4.0 + 0.05 * math.sqrt(period) * rng.standard_normal(N)
 
 
-def _integrate(D: _Drivers, L: roads.LaneTable):
-  """One 0.1 s step: the held acceleration, lateral control, lane transitions, the new pose."""
-  act = D.active
-  v = D.v
-  v_new = np.maximum(v + D.a * DT, 0.0)
-  ds = 0.5 * (v + v_new) * DT
-  D.v = v_new
+class _Block:
+  """Per-step records of one block of K steps (attributes [K, n] arrays or lists of K arrays)."""
 
-  # --- Lateral pure pursuit on the Frenet offset; the relative heading turns kinematically.
+  def __init__(self, **kw):
+    self.__dict__.update(kw)
+
+
+def _blocks(T: int):
+  """(t0, t1) step ranges of the decision periods (MOBIL_EVERY is a multiple of DECIDE_EVERY)."""
+  starts = list(range(0, T, DECIDE_EVERY))
+  return list(zip(starts, starts[1:] + [T]))
+
+
+def _integrate_block(D: _Drivers, L: roads.LaneTable, K: int) -> _Block:
+  """K steps of 0.1 s: the held acceleration, lateral control, lane transitions; then all K poses at once.
+
+  Lateral: pure pursuit on the Frenet offset; the relative heading turns kinematically. A route that
+  ends leaves the scene. Returns x, y, h, v, act, s, d, psi, lane, all [K, N].
+  """
+  # Speeds under the held acceleration, and everything that does not depend on the lateral state, at once.
+  k = np.arange(1, K + 1, dtype=np.float64)[:, None]
+  V = np.maximum(D.v[None, :] + k * (D.a * DT)[None, :], 0.0)  # [K, N]
+  Vp = np.concatenate([D.v[None, :], V[:-1]])
+  DS = 0.5 * (Vp + V) * DT
+  LOOK = np.minimum(np.maximum(2.2 * V, 8.0), 38.0)
+  DMAX = np.minimum(0.035, (DT * 0.18) * V)
   target = np.minimum(np.maximum(D.wander, -0.3), 0.3) * D.is_car
-  look = np.minimum(np.maximum(2.2 * v_new, 8.0), 38.0)
-  psi_des = np.arctan2(target - D.d, look)
-  dmax = np.minimum(0.035, DT * v_new * 0.18)
-  D.psi = D.psi + np.minimum(np.maximum(psi_des - D.psi, -dmax), dmax)
-  D.d = D.d + ds * np.sin(D.psi)
-  D.s = D.s + ds * np.cos(D.psi)
-  D.chg &= np.abs(D.d) > 0.6
-  D.cool -= 1
+  d, psi = D.d, D.psi
+  Dl = np.empty((K, D.N))
+  PSI = np.empty((K, D.N))
+  for j in range(K):
+    dm = DMAX[j]
+    psi = psi + np.minimum(np.maximum(np.arctan2(target - d, LOOK[j]) - psi, -dm), dm)
+    d = d + DS[j] * np.sin(psi)
+    Dl[j], PSI[j] = d, psi
+  S = D.s[None, :] + np.cumsum(DS * np.cos(PSI), 0)  # [K, N] along the lane at the block start
+  # Lane transitions along the route (s is re-based on the lane reached); a route that ends leaves the scene.
+  act = D.active
+  cur_len = L.length[np.maximum(D.route[:, 0], 0)]
+  lane = np.repeat(D.route[None, :, 0], K, 0)
+  ACT = np.repeat(act[None], K, 0)
+  idx = np.nonzero(act & (S[-1] > cur_len))[0]
+  if len(idx):
+    R, C = D.route[idx], D.cum[idx]  # [n, ROUTE]
+    Sx = S[:, idx]  # [K, n]
+    hop = (Sx[:, :, None] > C[None, :, 1:]).sum(2)  # route lanes whose start has been passed
+    last = (R >= 0).sum(1) - 1
+    ar = np.arange(len(idx))
+    ended = Sx > C[ar, last] + L.length[R[ar, last]]
+    ACT[:, idx] &= ~ended
+    lane[:, idx] = R[ar[None, :], hop]
+    S[:, idx] = Sx - C[ar[None, :], hop]
+    for h in range(1, int(hop[-1].max()) + 1):
+      D.advance(idx[hop[-1] >= h])
+    act = ACT[-1].copy()
+  s = S[-1].copy()
+  v = V[-1]
+  D.v, D.d, D.psi, D.s, D.active = v, d, psi, s, act.copy()
+  D.cool -= K
+  D.chg &= (np.abs(Dl) > 0.6).all(0)
+  x, y, h = _pose(L, np.maximum(lane, 0).ravel(), S.ravel())
+  h = h.reshape(K, -1)
+  x = x.reshape(K, -1) - np.sin(h) * Dl
+  y = y.reshape(K, -1) + np.cos(h) * Dl
+  h = h + PSI
+  D.x, D.y, D.h = x[-1], y[-1], h[-1]
+  return _Block(x=x, y=y, h=h, v=V, act=ACT, s=S, d=Dl, psi=PSI, lane=lane)
 
-  # --- Lane transitions along the route; a route that ends leaves the scene.
-  for _ in range(2):
-    over = act & (D.s > L.length[np.maximum(D.route[:, 0], 0)])
-    if not over.any():
-      break
-    end = over & (D.route[:, 1] < 0)
-    D.active &= ~end
-    act = D.active
-    idx = np.nonzero(over & ~end)[0]
-    if len(idx):
-      D.advance(idx)
+
+def _mobil_enter(D: _Drivers, L: roads.LaneTable, sources, rng, rate: float, blk: _Block):
+  """MOBIL lane changes and new entries after the last step of a block (its last record row is redone)."""
+  _mobil(D, L)
+  _enter(D, L, sources, rng, rate)
   _update_pose(D, L)
+  blk.x[-1], blk.y[-1], blk.h[-1], blk.v[-1], blk.act[-1] = D.x, D.y, D.h, D.v, D.active
 
 
 def _mobil(D: _Drivers, L: roads.LaneTable):
-  """MOBIL lane changes (every 0.5 s): incentive beyond a threshold, safe for the new follower."""
+  """MOBIL lane changes (every MOBIL_EVERY steps): incentive beyond a threshold, safe for the new follower."""
   lane = np.maximum(D.route[:, 0], 0)
   ids = np.nonzero(D.active)[0]
   gid = np.nonzero(D.active & D.chg)[0]
@@ -744,68 +894,84 @@ def _enter(D: _Drivers, L: roads.LaneTable, sources, rng, rate: float):
     D.born[i] = True
 
 
-def _step_peds(P: _Peds, D: _Drivers, walk_row, rng, decide: bool):
-  """One 0.1 s pedestrian step; who may start crossing and who is blocked is decided at 5 Hz."""
-  if P.P == 0:
-    return
+def _peds_decide(P: _Peds, dact, dx, dy, dh, dv, dlen, dwid, walk_row, rng):
+  """Who may start crossing and who is blocked (5 Hz), from the drivers' state (arrays [N]) at this step."""
   x, y, h = P.x, P.y, P.h
-  if P.heading is None:
-    P.heading = np.where(P.v_des > 0, h, P.stand_h)
-    P.blocked = np.zeros(P.P, bool)
-  if decide:
-    ia = np.nonzero(D.active)[0]
-    vx, vy = D.x[ia], D.y[ia]
-    # Waiting crossers start on a walk phase when no vehicle is close.
-    wi = np.nonzero(P.wait & P.active)[0]
-    if len(wi):
-      if len(ia):
-        d = np.sqrt((x[wi, None] - vx[None, :]) ** 2 + (y[wi, None] - vy[None, :]) ** 2)
-        clear = (d > 10.0 + 3.5 * D.v[ia][None, :]).all(1)
-      else:
-        clear = np.ones(len(wi), bool)
-      ok = walk_row[P.path_cw[P.path[wi]]] & clear & (rng.random(len(wi)) < 0.5)
-      P.wait[wi[ok]] = False
-    # Anything just ahead (vehicles within a wider reach, other pedestrians close) stops a pedestrian.
-    mv = np.nonzero(P.active & (P.v_des > 0) & ~P.wait)[0]
-    P.blocked[:] = False
-    if len(mv):
-      c, s_ = np.cos(h[mv]), np.sin(h[mv])
-      # Vehicles: would the pedestrian be inside a (0.7 m inflated) vehicle box 0.5 s + 0.8 m ahead?
-      near_v = ia[((x[mv, None] - D.x[ia][None, :]) ** 2 + (y[mv, None] - D.y[ia][None, :]) ** 2).min(0)
-                  < 20.0 ** 2] if len(ia) else ia
-      if len(near_v):
-        ia, vx, vy = near_v, D.x[near_v], D.y[near_v]
-        look = 0.8 + 0.5 * P.v[mv] + 0.4
-        qx, qy = x[mv] + c * look, y[mv] + s_ * look
-        vh = D.h[ia]
-        cv, sv = np.cos(vh), np.sin(vh)
-        sweep = 0.75 * D.v[ia][None, :]  # the box extended by the vehicle's next 1.5 s of travel
-        blocked_v = np.zeros(len(mv), bool)
-        for frac in (0.0, 1.0):
-          px_, py_ = x[mv] + (qx - x[mv]) * frac, y[mv] + (qy - y[mv]) * frac
-          rx, ry = px_[:, None] - vx[None, :], py_[:, None] - vy[None, :]
-          lon = rx * cv[None, :] + ry * sv[None, :] - sweep
-          lat = -rx * sv[None, :] + ry * cv[None, :]
-          blocked_v |= ((np.abs(lon) < D.length[ia][None, :] / 2 + 0.7 + sweep)
-                        & (np.abs(lat) < D.width[ia][None, :] / 2 + 0.7)).any(1)
-        P.blocked[mv] = blocked_v
-      pa = np.nonzero(P.active)[0]
-      rx, ry = x[pa][None, :] - x[mv, None], y[pa][None, :] - y[mv, None]
-      dx = rx * c[:, None] + ry * s_[:, None]
-      dy = -rx * s_[:, None] + ry * c[:, None]
-      P.blocked[mv] |= ((dx > 0.0) & (dx < 1.3 + P.v[mv, None]) & (np.abs(dy) < 0.9)
-                        & (pa[None, :] != mv[:, None])).any(1)
-  # Only walkers and crossers move (standers keep their pose).
+  ia = np.nonzero(dact)[0]
+  vx, vy = dx[ia], dy[ia]
+  # Waiting crossers start on a walk phase when no vehicle is close.
+  wi = np.nonzero(P.wait & P.active)[0]
+  if len(wi):
+    if len(ia):
+      d = np.sqrt((x[wi, None] - vx[None, :]) ** 2 + (y[wi, None] - vy[None, :]) ** 2)
+      clear = (d > 10.0 + 3.5 * dv[ia][None, :]).all(1)
+    else:
+      clear = np.ones(len(wi), bool)
+    ok = walk_row[P.path_cw[P.path[wi]]] & clear & (rng.random(len(wi)) < 0.5)
+    P.wait[wi[ok]] = False
+  # Anything just ahead (vehicles within a wider reach, other pedestrians close) stops a pedestrian.
+  mv = np.nonzero(P.active & (P.v_des > 0) & ~P.wait)[0]
+  P.blocked[:] = False
+  if len(mv):
+    c, s_ = np.cos(h[mv]), np.sin(h[mv])
+    # Vehicles: would the pedestrian be inside a (0.7 m inflated) vehicle box 0.5 s + 0.8 m ahead?
+    near_v = ia[((x[mv, None] - dx[ia][None, :]) ** 2 + (y[mv, None] - dy[ia][None, :]) ** 2).min(0)
+                < 20.0 ** 2] if len(ia) else ia
+    if len(near_v):
+      ia, vx, vy = near_v, dx[near_v], dy[near_v]
+      look = 0.8 + 0.5 * P.v[mv] + 0.4
+      qx, qy = x[mv] + c * look, y[mv] + s_ * look
+      vh = dh[ia]
+      cv, sv = np.cos(vh), np.sin(vh)
+      sweep = 0.75 * dv[ia][None, :]  # the box extended by the vehicle's next 1.5 s of travel
+      blocked_v = np.zeros(len(mv), bool)
+      for frac in (0.0, 1.0):
+        px_, py_ = x[mv] + (qx - x[mv]) * frac, y[mv] + (qy - y[mv]) * frac
+        rx, ry = px_[:, None] - vx[None, :], py_[:, None] - vy[None, :]
+        lon = rx * cv[None, :] + ry * sv[None, :] - sweep
+        lat = -rx * sv[None, :] + ry * cv[None, :]
+        blocked_v |= ((np.abs(lon) < dlen[ia][None, :] / 2 + 0.7 + sweep)
+                      & (np.abs(lat) < dwid[ia][None, :] / 2 + 0.7)).any(1)
+      P.blocked[mv] = blocked_v
+    pa = np.nonzero(P.active)[0]
+    rx, ry = x[pa][None, :] - x[mv, None], y[pa][None, :] - y[mv, None]
+    dx_ = rx * c[:, None] + ry * s_[:, None]
+    dy_ = -rx * s_[:, None] + ry * c[:, None]
+    P.blocked[mv] |= ((dx_ > 0.0) & (dx_ < 1.3 + P.v[mv, None]) & (np.abs(dy_) < 0.9)
+                      & (pa[None, :] != mv[:, None])).any(1)
+
+
+def _peds_move(P: _Peds, K: int, ox, oy, oh, ov, oact):
+  """K pedestrian steps of 0.1 s (only walkers and crossers move); all K poses are looked up at once.
+
+  Writes the K per-step records into ox, oy, oh (heading), ov, oact ([K, P] views).
+  """
+  ox[:], oy[:], oh[:], ov[:], oact[:] = P.x, P.y, P.heading, P.v, P.active
   m = P.movers
   if len(m) == 0:
     return
   v_des = np.where(P.wait[m] | P.blocked[m], 0.0, P.v_des[m])
-  v = P.v[m]
-  acc = np.minimum(np.maximum((v_des - v) / 0.5, -2.5), 1.0)
-  v_new = np.maximum(v + acc * DT, 0.0)
-  P.s[m] += 0.5 * (v + v_new) * DT
-  P.v[m] = v_new
-  P.active[m] &= P.s[m] < P.paths.length[P.path[m]] - 0.05
-  dh = (h[m] - P.heading[m] + np.pi) % (2 * np.pi) - np.pi
-  P.heading[m] += np.minimum(np.maximum(dh, -0.12), 0.12)
-  P.pose(m)
+  v, s = P.v[m], P.s[m]
+  V = np.empty((K, len(m)))
+  S = np.empty((K, len(m)))
+  for k in range(K):
+    v_new = np.maximum(v + np.minimum(np.maximum((v_des - v) * (DT / 0.5), -2.5 * DT), DT), 0.0)
+    s = s + 0.5 * DT * (v + v_new)
+    v = V[k] = v_new
+    S[k] = s
+  act = P.active[m] & (S < P.paths.length[P.path[m]] - 0.05)
+  act = np.logical_and.accumulate(act, 0)
+  x, y, h = _pose(P.paths, np.tile(P.path[m], K), S.ravel())
+  h = h.reshape(K, -1)
+  lat = P.lat[m]
+  x = x.reshape(K, -1) - np.sin(h) * lat
+  y = y.reshape(K, -1) + np.cos(h) * lat
+  hd = np.empty((K, len(m)))
+  h_prev, heading = P.h[m], P.heading[m]
+  for k in range(K):
+    heading = heading + np.minimum(np.maximum((h_prev - heading + np.pi) % (2 * np.pi) - np.pi, -0.12), 0.12)
+    hd[k] = heading
+    h_prev = h[k]
+  P.s[m], P.v[m], P.active[m], P.heading[m] = s, v, act[-1], heading
+  P.x[m], P.y[m], P.h[m] = x[-1], y[-1], h[-1]
+  ox[:, m], oy[:, m], oh[:, m], ov[:, m], oact[:, m] = x, y, hd, V, act

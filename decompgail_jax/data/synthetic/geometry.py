@@ -8,6 +8,24 @@ import numpy as np
 SPACING = 1.0  # point spacing of lanes, lines and edges (m); WOMD uses ~0.5-1 m
 
 
+def linspace(a: float, b: float, n: int) -> np.ndarray:
+  """n evenly spaced values from a to b inclusive (np.linspace without its per-call overhead)."""
+  if n == 1:
+    return np.array([float(a)])
+  u = np.arange(n) * ((b - a) / (n - 1)) + a
+  u[-1] = b
+  return u
+
+
+def gradient(p: np.ndarray) -> np.ndarray:
+  """Central differences along axis 0 (one-sided at the ends), as np.gradient with unit spacing."""
+  g = np.empty(p.shape)
+  g[1:-1] = (p[2:] - p[:-2]) / 2.0
+  g[0] = p[1] - p[0]
+  g[-1] = p[-1] - p[-2]
+  return g
+
+
 def unit(v) -> np.ndarray:
   v = np.asarray(v, np.float64)
   return v / max(float(np.hypot(v[0], v[1])), 1e-12)
@@ -38,7 +56,7 @@ def resample(pts, spacing: float = SPACING) -> np.ndarray:
     seg = seg[seg > 1e-9]
   cum = np.concatenate([[0.0], np.cumsum(seg)])
   n = max(2, int(math.ceil(cum[-1] / spacing - 1e-9)) + 1)
-  s = np.linspace(0.0, cum[-1], n)
+  s = linspace(0.0, cum[-1], n)
   return np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], 1)
 
 
@@ -48,12 +66,12 @@ def bezier(p0, t0, p3, t3, k: float = 0.39, n: int = 96) -> np.ndarray:
   chord = float(np.hypot(*(p3 - p0)))
   p1 = p0 + k * chord * unit(t0)
   p2 = p3 - k * chord * unit(t3)
-  u = np.linspace(0.0, 1.0, n)[:, None]
+  u = linspace(0.0, 1.0, n)[:, None]
   return (1 - u) ** 3 * p0 + 3 * (1 - u) ** 2 * u * p1 + 3 * (1 - u) * u ** 2 * p2 + u ** 3 * p3
 
 
 def left_normals(pts: np.ndarray) -> np.ndarray:
-  t = np.gradient(pts, axis=0)
+  t = gradient(pts)
   t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-12)[:, None]
   return rot90(t)
 
@@ -65,21 +83,25 @@ def offset(pts: np.ndarray, d: float) -> np.ndarray:
 
 def headings(pts: np.ndarray) -> np.ndarray:
   """float [n]: per-vertex heading (central differences), unwrapped along the polyline."""
-  t = np.gradient(pts, axis=0)
-  return np.unwrap(np.arctan2(t[:, 1], t[:, 0]))
+  t = gradient(pts)
+  a = np.arctan2(t[:, 1], t[:, 0])
+  dd = np.diff(a)
+  corr = np.where(np.abs(dd) < math.pi, 0.0, (dd + math.pi) % (2 * math.pi) - math.pi - dd)
+  a[1:] += np.cumsum(corr)  # np.unwrap, lean
+  return a
 
 
 def straight(p0, p1, spacing: float = SPACING) -> np.ndarray:
   p0, p1 = np.asarray(p0, np.float64), np.asarray(p1, np.float64)
   n = max(2, int(math.ceil(math.hypot(*(p1 - p0)) / spacing - 1e-9)) + 1)
-  u = np.linspace(0.0, 1.0, n)[:, None]
+  u = linspace(0.0, 1.0, n)[:, None]
   return p0 + u * (p1 - p0)
 
 
 def arc_ref(length: float, radius: float, sign: float, n: int = 200) -> np.ndarray:
   """A circular-arc reference line of the given length, centred on the origin, heading +x at its middle."""
   ang = length / radius
-  a = np.linspace(-ang / 2, ang / 2, n)
+  a = linspace(-ang / 2, ang / 2, n)
   x = radius * np.sin(a)
   y = sign * radius * (1 - np.cos(a))
   return np.stack([x, y - y.mean()], 1)
@@ -87,7 +109,7 @@ def arc_ref(length: float, radius: float, sign: float, n: int = 200) -> np.ndarr
 
 def s_curve_ref(length: float, amplitude: float, n: int = 200) -> np.ndarray:
   """A smooth S-shaped reference line (a sine of one period stretched over `length`)."""
-  x = np.linspace(-length / 2, length / 2, n)
+  x = linspace(-length / 2, length / 2, n)
   y = amplitude * np.sin(np.pi * x / length)
   return np.stack([x, y], 1)
 

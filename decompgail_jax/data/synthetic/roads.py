@@ -563,7 +563,7 @@ def _conflicts(pts, length, junction_id, exits, close: float = 2.6, margin: floa
     arc = np.zeros((J, P))
     for i, (l, p) in enumerate(zip(lanes, sub)):
       xy[i, :len(p)] = p
-      arc[i, :len(p)] = np.linspace(0.0, length[l], len(pts[l]))[::2]
+      arc[i, :len(p)] = geo.linspace(0.0, length[l], len(pts[l]))[::2]
     flat = xy.reshape(-1, 2).astype(np.float32)
     d2 = (flat[:, None, 0] - flat[None, :, 0]) ** 2 + (flat[:, None, 1] - flat[None, :, 1]) ** 2
     near = (d2.reshape(J, P, J, P) < close * close).any(3)  # [J(a), P(a), J(b)]
