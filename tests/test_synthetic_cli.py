@@ -3,6 +3,7 @@ import json
 import os
 import subprocess
 
+import numpy as np
 import pytest
 
 from decompgail_jax.cli import dataset_stats, make_synthetic
@@ -40,3 +41,20 @@ def test_bad_split_is_one_line_error(tmp_path):
                       "--num-scenarios", "1", "--seed", "0", "--split", "dev", "--quiet"], capture_output=True,
                      text=True)
   assert r.returncode == 2 and "--split" in r.stderr and r.stderr.strip().count("\n") == 0
+
+
+def test_max_tracks_caps_to_the_nearest_tracks_of_the_sdc(tmp_path):
+  from decompgail_jax.data.scenario import parse_scenario
+  from decompgail_jax.data.synthetic import generate
+  full = parse_scenario(generate.generate_scenario(0, 3, "train"))
+  capped = parse_scenario(generate.generate_scenario(0, 3, "train", max_tracks=16))
+  assert full.tracks.num_tracks > 16 and capped.tracks.num_tracks == 16
+  # The SDC stays, and every kept track valid now is at least as close as any dropped one valid now.
+  cur = capped.current_time_index
+  sdc = capped.tracks.is_sdc.argmax()
+  assert capped.tracks.valid[sdc].all()
+  p = lambda sc: np.stack([sc.tracks.x[:, cur], sc.tracks.y[:, cur]], -1)
+  d_cap = np.linalg.norm(p(capped)[capped.sim_agent_mask] - p(capped)[sdc], axis=-1)
+  fsdc = full.tracks.is_sdc.argmax()
+  d_full = np.sort(np.linalg.norm(p(full)[full.sim_agent_mask] - p(full)[fsdc], axis=-1))
+  np.testing.assert_allclose(np.sort(d_cap), d_full[:len(d_cap)], atol=1e-3)

@@ -100,19 +100,26 @@ def simulate_world(seed: int, index: int, split: str = "train", family: str | No
   raise RuntimeError(f"scenario {split}/{index}: no vehicle valid at every step")  # pragma: no cover
 
 
-def generate_scenario(seed: int, index: int, split: str = "train", family: str | None = None) -> bytes:
-  """Serialised `scenario_pb2.Scenario` bytes of one synthetic scenario (of a random family unless given)."""
+def generate_scenario(seed: int, index: int, split: str = "train", family: str | None = None,
+                      max_tracks: int = behaviour.MAX_TRACKS) -> bytes:
+  """Serialised `scenario_pb2.Scenario` bytes of one synthetic scenario (of a random family unless given).
+
+  At most `max_tracks` tracks are kept (WOMD's 128 by default), those valid at the current step and
+  nearest to the SDC first, as WOMD selects them; a smaller cap gives lighter scenes (the demo's).
+  """
   rng, net, plan, tr, sdc = simulate_world(seed, index, split, family)
   valid = tr.valid.copy()
   keep = np.zeros(len(valid), bool)
   keep[sdc] = True
   _occlude(valid, keep, rng)
-  # Tracks seen at least once, at most 128, nearest to the SDC first when there are too many.
+  # Tracks seen at least once, at most max_tracks, nearest to the SDC first when there are too many.
+  if not 1 <= max_tracks <= behaviour.MAX_TRACKS:
+    raise UserError(f"--max-tracks: must be in [1, {behaviour.MAX_TRACKS}], got {max_tracks}")
   seen = np.nonzero(valid.any(1))[0]
-  if len(seen) > behaviour.MAX_TRACKS:
+  if len(seen) > max_tracks:
     d = np.hypot(tr.x[seen, CURRENT_INDEX] - tr.x[sdc, CURRENT_INDEX], tr.y[seen, CURRENT_INDEX] - tr.y[sdc, CURRENT_INDEX])
     d[~valid[seen, CURRENT_INDEX]] += 1e4
-    seen = np.sort(seen[np.argsort(d)[:behaviour.MAX_TRACKS]])
+    seen = np.sort(seen[np.argsort(d)[:max_tracks]])
   order = seen[rng.permutation(len(seen))]
   sdc_new = int(np.nonzero(order == sdc)[0][0])
 
@@ -225,12 +232,13 @@ def _map_features(net: roads.Network, to_global, rng):
 # Datasets.
 
 def _work(task):
-  seed, split, start, stop = task
-  return [generate_scenario(seed, i, split) for i in range(start, stop)]
+  seed, split, start, stop, max_tracks = task
+  return [generate_scenario(seed, i, split, max_tracks=max_tracks) for i in range(start, stop)]
 
 
 def write_dataset(output: str, num_scenarios: int, seed: int, shards: int = 1, split: str = "train",
-                  workers: int = 1, progress: bool = True, chunk: int = 4) -> list[str]:
+                  workers: int = 1, progress: bool = True, chunk: int = 4,
+                  max_tracks: int = behaviour.MAX_TRACKS) -> list[str]:
   """Writes `num_scenarios` scenarios as `output/<split>.tfrecord-0000k-of-0000K`; returns the paths.
 
   Shard k holds the contiguous indices [k*N//K, (k+1)*N//K). Workers generate chunks in parallel;
@@ -252,7 +260,7 @@ def write_dataset(output: str, num_scenarios: int, seed: int, shards: int = 1, s
   tasks, owner = [], []
   for k, (a, b) in enumerate(bounds):
     for c in range(a, b, chunk):
-      tasks.append((seed, split, c, min(c + chunk, b)))
+      tasks.append((seed, split, c, min(c + chunk, b), int(max_tracks)))
       owner.append(k)
   from tqdm import tqdm
 
@@ -292,6 +300,7 @@ def ensure_datasets(cfg, progress: bool = True) -> dict:
     paths = shard_paths(cfg.output, split, int(sc.shards))
     if not all(os.path.isfile(p) for p in paths):
       paths = write_dataset(cfg.output, int(sc.num_scenarios), int(cfg.seed), shards=int(sc.shards), split=split,
-                            workers=int(cfg.workers), progress=progress)
+                            workers=int(cfg.workers), progress=progress,
+                            max_tracks=int(cfg.get("max_tracks", behaviour.MAX_TRACKS)))
     out[split] = paths
   return out
