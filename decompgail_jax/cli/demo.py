@@ -1,0 +1,127 @@
+"""bin/demo: the study on the embedded synthetic world, end to end (resumable: rerun to continue).
+
+  bin/demo [--quick] [--seeds N] [key=value overrides of configs/demo.py]
+
+1. generate the synthetic train / val / test splits (once, into data/synthetic/), preprocess them;
+2. evaluate log replay and constant velocity (JAX WOSAC 2025 metrics, 32 rollouts);
+3. BC-pretrain SMART-nano, evaluate it;
+4. fine-tune from the same BC checkpoint with DecompGAIL, PS-GAIL (all neighbours) and PS-GAIL
+   (5 neighbours), N seeds each, evaluate each;
+5. write runs/demo/report.md with the table, the stability figure and the reward / realism figures.
+"""
+from __future__ import annotations
+
+import glob
+import json
+import os
+import time
+
+from decompgail_jax.cli.common import make_parser, run
+
+
+def main(argv) -> int:
+  p = make_parser("demo", __doc__.splitlines()[0])
+  p.add_argument("--quick", action="store_true", help="a first look in about 5 minutes (smaller everything)")
+  p.add_argument("--seeds", type=int, default=None, help="fine-tune seeds (mean and std in the report)")
+  p.add_argument("--config", default="configs/demo.py", help="the demo config file")
+  p.add_argument("overrides", nargs="*", help="config overrides key=value")
+  a = p.parse_args(argv)
+  from decompgail_jax.configlib import load_config
+  from decompgail_jax.demo import pipeline as pl
+  from decompgail_jax.demo import report
+  from decompgail_jax.errors import UserError
+
+  cfg = load_config(f"{a.config}:quick" if a.quick else a.config, a.overrides)
+  seeds = list(range(int(a.seeds if a.seeds is not None else cfg.num_seeds)))
+  if not seeds:
+    raise UserError("--seeds: must be >= 1")
+  if a.quick:
+    cfg.unlock()
+    cfg.workdir = cfg.workdir + "_quick"
+    cfg.lock()
+  timings = {}
+  t_all = time.time()
+
+  def timed(name, fn, *args):
+    t0 = time.time()
+    out = fn(*args)
+    timings[name] = timings.get(name, 0.0) + time.time() - t0
+    return out
+
+  paths = timed("synthetic data", pl.ensure_data, cfg)
+  bc_cfg = pl.bc_config(cfg)
+  caches = timed("preprocess", pl.ensure_caches, cfg, bc_cfg.data)
+  scenes, ids = pl.load_eval_scenes(caches["val"], int(cfg.eval_scenes))
+  eval_dir = os.path.join(cfg.workdir, "eval")
+
+  def cached_eval(name, make_rollouts):
+    path = os.path.join(eval_dir, f"{name}.json")
+    if os.path.isfile(path):
+      with open(path) as f:
+        return json.load(f)
+    return pl.evaluate(scenes, ids, make_rollouts(), path)
+
+  baselines = {}
+  for kind, label in (("log_replay", "Log replay"), ("constant_velocity", "Constant velocity")):
+    baselines[label] = timed("evaluate", cached_eval, kind, lambda k=kind: pl.baseline_rollouts(scenes, k, int(cfg.num_rollouts)))
+
+  bc_dir = timed("BC pretraining", pl.train_bc, cfg)
+
+  def policy_eval(name, params_fn):
+    def make():
+      import jax
+      from decompgail_jax.models.policy import SmartPolicy
+      from decompgail_jax.models.presets import ModelConfig
+      from decompgail_jax.tokens import agent as agent_tok
+      from decompgail_jax.train.smart_task import load_vocabulary
+      model = SmartPolicy(ModelConfig.from_config(bc_cfg.model))
+      table = agent_tok.vocab_table(load_vocabulary(bc_cfg.tokens))
+      return pl.policy_rollouts(model, params_fn(), table, scenes, int(cfg.num_rollouts), int(cfg.seed) + 17,
+                                int(cfg.rollout_batch))
+    return timed("evaluate", cached_eval, name, make)
+
+  def bc_params():
+    from decompgail_jax.train import checkpointing
+    return checkpointing.restore_params(bc_dir, "latest")
+
+  bc_eval = policy_eval("bc", bc_params)
+
+  runs, logs, last_dirs = {}, {}, {}
+  for name, spec in cfg.methods.items():
+    runs[name] = []
+    for seed in seeds:
+      wd = timed(f"fine-tune {name}", pl.train_gail, cfg, name, spec, seed, bc_dir)
+      last_dirs.setdefault(name, wd)
+
+      def gail_params(wd=wd):
+        from decompgail_jax.train import gail
+        return gail.load_run(wd).policy_params
+      runs[name].append(policy_eval(f"{pl.run_slug(name)}_seed{seed}", gail_params))
+    from decompgail_jax.viz.figures import read_jsonl
+    logs[name] = read_jsonl(os.path.join(last_dirs[name], "metrics.jsonl"))
+
+  fig_dir = os.path.join(cfg.workdir, "figures")
+  figures = {}
+  from decompgail_jax.viz.figures import stability_figure
+  figures["stability"] = stability_figure(logs, os.path.join(fig_dir, "stability.png"))
+  if "DecompGAIL" in last_dirs:
+    k = int(cfg.figure_scenes)
+    npz = pl.score_rollouts(last_dirs["DecompGAIL"], scenes[:k], ids[:k], int(cfg.seed),
+                            os.path.join(fig_dir, "decompgail_scores.npz"))
+    figures.update(pl.render_score_figures(npz, paths["val"], fig_dir))
+  timings["total"] = time.time() - t_all
+  settings = {"argv": ["bin/demo"] + list(argv), "seeds": seeds, "validation scenes": len(ids),
+              "rollouts per scene": int(cfg.num_rollouts), "BC updates": int(cfg.bc_steps),
+              "fine-tune iterations": int(cfg.gail_iterations), "tracks per scene (max)": int(cfg.max_tracks)}
+  out = report.write_report(os.path.join(cfg.workdir, "report.md"), baselines=baselines, bc=bc_eval, runs=runs,
+                            logs=logs, seeds=seeds, figures=figures, timings=timings, settings=settings)
+  pl.log(f"report: {out} ({timings['total']:.0f} s in all)")
+  with open(out) as f:
+    text = f.read()
+  start = text.find("## Realism")
+  print(text[start:text.find("## Training stability")] if start >= 0 else text)
+  return 0
+
+
+if __name__ == "__main__":
+  run(main)

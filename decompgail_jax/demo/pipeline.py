@@ -1,0 +1,257 @@
+"""The demo's stages, each resumable: a stage whose output exists is skipped on the next run.
+
+  data      -> data/synthetic/{train,val,test}.tfrecord-*        (bin/make_synthetic)
+  caches    -> data/cache/{training,validation,testing}/          (bin/preprocess)
+  baselines -> runs/demo/eval/{log_replay,constant_velocity}.json  (JAX WOSAC metrics)
+  bc        -> runs/demo/bc/                                       (bin/train_bc, nano preset)
+  fine-tune -> runs/demo/<method>/seed<k>/                         (bin/train_gail)
+  eval      -> runs/demo/eval/<run>.json                           (32 rollouts per validation scene)
+"""
+from __future__ import annotations
+
+import glob
+import json
+import os
+import sys
+import time
+from typing import Sequence
+
+import ml_collections
+import numpy as np
+
+from decompgail_jax.errors import UserError
+
+SPLIT_CACHE = {"train": "training", "val": "validation", "test": "testing"}
+
+
+def log(msg: str) -> None:
+  print(f"[demo {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def _write_json(path: str, obj) -> None:
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  tmp = f"{path}.tmp-{os.getpid()}"
+  with open(tmp, "w") as f:
+    json.dump(obj, f, indent=1, sort_keys=True)
+  os.replace(tmp, path)
+
+
+def default_vocab_path() -> str:
+  """The committed default vocabulary, built from the synthetic training split (bin/build_vocab)."""
+  import importlib.resources
+  return str(importlib.resources.files("decompgail_jax") / "assets" / "vocab_synthetic.npz")
+
+
+# -- data ---------------------------------------------------------------------------------------------
+def ensure_data(cfg: ml_collections.ConfigDict) -> dict[str, list[str]]:
+  from decompgail_jax.data.synthetic import generate
+  syn = ml_collections.ConfigDict({"output": cfg.data_root, "seed": cfg.seed, "workers": cfg.workers,
+                                   "max_tracks": cfg.max_tracks, "splits": cfg.splits.to_dict()})
+  t0 = time.time()
+  out = generate.ensure_datasets(syn)
+  log(f"synthetic splits ready in {cfg.data_root}/ ({time.time() - t0:.0f} s): "
+      + ", ".join(f"{k} {len(v)} shards" for k, v in out.items()))
+  return out
+
+
+def ensure_caches(cfg: ml_collections.ConfigDict, data_cfg: ml_collections.ConfigDict) -> dict[str, str]:
+  from decompgail_jax.data import preprocess as prep
+  out = {}
+  for split, name in SPLIT_CACHE.items():
+    d = os.path.join(cfg.cache_root, name)
+    m = prep.preprocess(os.path.join(cfg.data_root, f"{split}.tfrecord*"), d, data_cfg, workers=int(cfg.workers),
+                        split=name, progress=True)
+    log(f"cache {d}: {m['scenarios']} scenes, {m['skipped']} skipped")
+    out[split] = d
+  return out
+
+
+def load_eval_scenes(cache_dir: str, n: int):
+  """The first n scenes of a cache (numpy Scenes) and their scenario ids."""
+  from decompgail_jax.data import preprocess as prep
+  from decompgail_jax.data.cache import SceneDataSource
+  src = SceneDataSource(cache_dir)
+  ids_table = prep.load_manifest(cache_dir)["scenario_ids"]
+  scenes = [src[i] for i in range(min(n, len(src)))]
+  ids = [ids_table[int(s.scenario_index)] for s in scenes]
+  return scenes, ids
+
+
+# -- evaluation ---------------------------------------------------------------------------------------
+def baseline_rollouts(scenes, kind: str, num_rollouts: int) -> list:
+  """Log replay / constant velocity futures as metrics `Rollouts` [R, A, 80] in the scenes' agent order."""
+  from decompgail_jax.data.scene import CURRENT_INDEX, NUM_FUTURE
+  from decompgail_jax.metrics.wosac import Rollouts
+  out = []
+  for s in scenes:
+    xyz, head = np.asarray(s.agent_xyz), np.asarray(s.agent_heading)
+    cur = CURRENT_INDEX
+    if kind == "log_replay":
+      fut = np.concatenate([xyz[:, cur + 1:cur + 1 + NUM_FUTURE], head[:, cur + 1:cur + 1 + NUM_FUTURE, None]], -1)
+    elif kind == "constant_velocity":
+      t = np.arange(1, NUM_FUTURE + 1, dtype=np.float32) * 0.1
+      v = np.asarray(s.agent_vel)[:, cur]
+      fut = np.stack([xyz[:, cur, None, 0] + v[:, None, 0] * t, xyz[:, cur, None, 1] + v[:, None, 1] * t,
+                      np.repeat(xyz[:, cur, None, 2], NUM_FUTURE, 1), np.repeat(head[:, cur, None], NUM_FUTURE, 1)], -1)
+    else:
+      raise ValueError(kind)
+    fut = np.repeat(fut[None].astype(np.float32), num_rollouts, 0)
+    out.append(Rollouts(x=fut[..., 0], y=fut[..., 1], z=fut[..., 2], heading=fut[..., 3]))
+  return out
+
+
+def evaluate(scenes, ids, rollouts, path: str, batch_size: int = 4) -> dict:
+  from decompgail_jax.metrics.evaluate import evaluate_rollouts
+  t0 = time.time()
+  res = evaluate_rollouts(scenes, rollouts, "2025", scenario_ids=ids, batch_size=batch_size)
+  _write_json(path, res)
+  b = res["buckets"]
+  log(f"{os.path.basename(path)}: metametric {b['realism_meta_metric']:.4f}, minADE {b['min_ade']:.3f} "
+      f"({len(ids)} scenes, {time.time() - t0:.0f} s)")
+  return res
+
+
+def policy_rollouts(model, params, table, scenes, num_rollouts: int, seed: int, batch: int, rollout_cfg=None):
+  """32 closed-loop rollouts per scene of a policy; returns metrics `Rollouts` per scene and the npz dict."""
+  import jax
+  from decompgail_jax.data.loader import stack_scenes
+  from decompgail_jax.metrics.wosac import Rollouts
+  from decompgail_jax.sim import rollout as sim
+  from decompgail_jax.sim.config import RolloutConfig
+  rcfg = rollout_cfg or RolloutConfig(num_rollouts=num_rollouts)
+  fn = sim.make_rollout_fn(model, rcfg)
+  key = jax.random.key(seed)
+  per = []
+  for i in range(0, len(scenes), batch):
+    chunk = list(scenes[i:i + batch])
+    n = len(chunk)
+    chunk += [chunk[-1]] * (batch - n)  # pad the last batch (results dropped) so one compile serves all
+    sb = stack_scenes(chunk)
+    out = fn(params, sb, sim.scene_keys(key, sb.scenario_index), table)
+    out = jax.device_get(out)
+    for k in range(n):
+      per.append(Rollouts(x=out.x[k], y=out.y[k], z=out.z[k], heading=out.heading_10hz[k]))
+  return per
+
+
+# -- training -----------------------------------------------------------------------------------------
+def bc_config(cfg: ml_collections.ConfigDict):
+  from decompgail_jax.configlib import load_config
+  return load_config(f"configs/bc_nano.py:{cfg.cache_root}", list(cfg.data_overrides) + [
+      f"train.num_steps={int(cfg.bc_steps)}", f"train.global_batch={int(cfg.bc_batch)}",
+      f"train.log_every={max(1, int(cfg.bc_steps) // 20)}", f"train.eval_every={int(cfg.bc_steps)}",
+      f"train.checkpoint_every={max(1, int(cfg.bc_steps) // 4)}", "train.eval_max_batches=2",
+      f"train.seed={int(cfg.seed)}"])
+
+
+def train_bc(cfg: ml_collections.ConfigDict) -> str:
+  from decompgail_jax.train import bc
+  workdir = os.path.join(cfg.workdir, "bc")
+  t0 = time.time()
+  res = bc.train_and_evaluate(bc_config(cfg), workdir)
+  if res.stopped_by is not None:
+    raise UserError(f"{workdir}: BC was stopped by signal {res.stopped_by}; rerun bin/demo to resume")
+  log(f"BC nano: {res.update} updates, last loss {res.last_metrics.get('loss', float('nan')):.3f} "
+      f"({time.time() - t0:.0f} s) -> {workdir}")
+  return workdir
+
+
+def gail_config(cfg: ml_collections.ConfigDict, spec: str, seed: int):
+  from decompgail_jax.configlib import load_config
+  path, _, variant = spec.partition(":")
+  return load_config(f"{path}:{cfg.cache_root}{',' + variant if variant else ''}", list(cfg.data_overrides) + [
+      f"gail.num_iterations={int(cfg.gail_iterations)}", f"gail.eval_every={int(cfg.gail_eval_every)}",
+      f"gail.global_batch={int(cfg.gail_batch)}", f"gail.eval_batch={int(cfg.gail_eval_scenes)}",
+      f"gail.eval_num_scenes={int(cfg.gail_eval_scenes)}", f"gail.seed={int(seed)}"] + list(cfg.gail_overrides))
+
+
+def train_gail(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, bc_workdir: str) -> str:
+  from decompgail_jax.train import gail
+  workdir = os.path.join(cfg.workdir, run_slug(name), f"seed{seed}")
+  t0 = time.time()
+  res = gail.train_and_evaluate(gail_config(cfg, spec, seed), workdir, init=bc_workdir)
+  if res.stopped_by is not None:
+    raise UserError(f"{workdir}: fine-tuning was stopped by signal {res.stopped_by}; rerun bin/demo to resume")
+  log(f"{name} seed {seed}: {res.iteration} iterations ({time.time() - t0:.0f} s) -> {workdir}")
+  return workdir
+
+
+def run_slug(name: str) -> str:
+  return "".join(ch if ch.isalnum() else "_" for ch in name.lower()).strip("_").replace("__", "_")
+
+
+# -- figures ------------------------------------------------------------------------------------------
+def score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str) -> str:
+  """One DecompGAIL rollout per scene with the decomposed discriminator's scores, as a rollout .npz.
+
+  Extra per-agent arrays [S, 1, A, 16]: reward (r_t^i), scene_realism (S_t^i) and inter_with_sdc
+  (I_t^{sdc,i}: the SDC's interaction realism with agent i; NaN where i is not its neighbour).
+  """
+  import jax
+  import jax.numpy as jnp
+  from decompgail_jax.data.loader import stack_scenes
+  from decompgail_jax.rl import gail_batch
+  from decompgail_jax.sim import output as sim_out
+  from decompgail_jax.sim.rollout import rollout, scene_keys
+  from decompgail_jax.train import gail
+
+  run = gail.load_run(gail_workdir)
+  rcfg = run.spec.rollout.__class__(**{**run.spec.rollout.__dict__, "num_rollouts": 1})
+  sb = stack_scenes(list(scenes))
+
+  def fn(pp, dp, sc, key):
+    ro = rollout(pp, run.model, sc, scene_keys(key, sc.scenario_index), rcfg, run.table)
+    data = jax.vmap(lambda s, r: gail_batch.prepare_scene(pp, run.model, run.table, s, r))(sc, ro)
+    _, pol = gail_batch.disc_scores(run.disc, dp, data)
+    r, _ = gail_batch.rewards(pol, data.policy, run.spec.loss)
+    return ro, pol, r
+
+  ro, pol, r = jax.device_get(jax.jit(fn)(run.policy_params, run.disc_params, sb, jax.random.key(seed)))
+  d = sim_out.rollout_arrays(ro, sb, ids)
+  d["reward"] = np.asarray(r, np.float32)
+  d["scene_realism"] = np.asarray(jax.nn.sigmoid(pol.scene_logit), np.float32)
+  S, R, A, D = d["reward"].shape
+  inter = np.full((S, R, A, D), np.nan, np.float32)
+  if pol.inter_logit is not None:
+    I = np.asarray(jax.nn.sigmoid(jnp.asarray(pol.inter_logit)))  # [S, R, A, D, K]
+    idx, mask = np.asarray(pol.pair_idx), np.asarray(pol.pair_mask)
+    for s in range(S):
+      sdc = int(np.argmax(np.asarray(sb.agent_role)[s, :, 0]))
+      for t in range(D):
+        for k in np.flatnonzero(mask[s, 0, sdc, t]):
+          inter[s, 0, idx[s, 0, sdc, t, k], t] = I[s, 0, sdc, t, k]
+  d["inter_with_sdc"] = inter
+  np.savez(path, **d)
+  return path
+
+
+def render_score_figures(npz: str, scenario_paths: Sequence[str], out_dir: str) -> dict[str, str]:
+  """Figures 5 and 6-7 layouts for the scenes of a `score_rollouts` file."""
+  from decompgail_jax.data import scenario as scn
+  from decompgail_jax.viz import render, trajectories as tj
+  ro = tj.load_rollouts(npz)
+  wanted = {str(s): i for i, s in enumerate(ro.scenario_id)}
+  found = {}
+  for p in scenario_paths:
+    for _, sc in scn.read_scenarios(p):
+      if sc.scenario_id in wanted:
+        found[sc.scenario_id] = sc
+  steps = [15, 40, 70]
+  strips_r, strips_e = [], []
+  for sid, s in wanted.items():
+    sc = found[sid]
+    sim = tj.simulated_trajectories(sc, ro, s, 0)
+    rew = tj.scalar_per_step(sc, ro, s, 0, "reward")
+    strips_r.append(render.render_strip(sc, steps, sim, render.scalar_coloring(rew, "viridis", "agent reward r_t^i"),
+                                        radius=50.0, panel_px=360))
+    sdc_row = int(np.argmax(sc.tracks.is_sdc))
+    scene_r = tj.scalar_per_step(sc, ro, s, 0, "scene_realism")[sdc_row]
+    inter = tj.scalar_per_step(sc, ro, s, 0, "inter_with_sdc")
+    strips_e.append(render.render_strip(sc, steps, sim, render.ego_coloring(sdc_row, scene_r, inter),
+                                        radius=50.0, panel_px=360))
+  out = {}
+  for key, strips in (("reward", strips_r), ("realism", strips_e)):
+    w = max(im.shape[1] for im in strips)
+    img = np.concatenate([np.pad(im, ((0, 0), (0, w - im.shape[1]), (0, 0)), constant_values=255) for im in strips], 0)
+    out[key] = render.save_png(os.path.join(out_dir, f"{key}.png"), img)
+  return out
