@@ -150,13 +150,15 @@ def _temporal_edges(pos, heading, valid, window: int):
 
 def _map_edges(map_feats: MapFeatures, pos, heading, valid, k: int, radius: float):
   """Per step: the k nearest valid map tokens of each agent: (idx [A, T, K], rel [A, T, K, 3], mask)."""
+  mpos, mtheta, mmask = (jnp.asarray(a) for a in (map_feats.pos, map_feats.theta, map_feats.mask))
+
   def one(a):
     p, v = a
-    return nearest(p, map_feats.pos, map_feats.mask[None, :] & v[:, None], k, radius)
+    return nearest(p, mpos, mmask[None, :] & v[:, None], k, radius)
 
   idx, mask = jax.lax.map(one, (pos.transpose(1, 0, 2), valid.T))
   idx, mask = idx.transpose(1, 0, 2), mask.transpose(1, 0, 2)
-  rel = rel_pose(map_feats.pos[idx], map_feats.theta[idx], pos[:, :, None], heading[:, :, None])
+  rel = rel_pose(mpos[idx], mtheta[idx], pos[:, :, None], heading[:, :, None])
   return idx, rel, mask
 
 

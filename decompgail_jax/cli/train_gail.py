@@ -1,0 +1,46 @@
+"""bin/train_gail: DecompGAIL (or PS-GAIL) fine-tuning of a BC checkpoint, resuming from the workdir.
+
+  bin/train_gail --config configs/decompgail.py[:ROOT,VARIANTS] --init BC_WORKDIR --workdir DIR [key=value ...]
+
+`--init` is a bin/train_bc workdir (its `gail.init_step` checkpoint, "best" by default, is
+restored); it is ignored when DIR already holds a GAIL checkpoint (the run resumes exactly).
+Overrides address the config tree, e.g. `gail.num_iterations=500 gail.scene_realism=False`.
+SIGTERM / SIGINT save a checkpoint and exit with 128 + signal.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+from typing import Sequence
+
+from decompgail_jax.cli.common import make_parser, run
+
+
+def main(argv: Sequence[str] | None) -> int:
+  p = make_parser("train_gail", "GAIL fine-tuning (DecompGAIL / PS-GAIL) of a BC-pretrained policy")
+  p.add_argument("--config", required=True, help="configs/FILE.py[:ARG]")
+  p.add_argument("--init", default=None, help="BC workdir to start from (not needed to resume)")
+  p.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, tb/)")
+  p.add_argument("overrides", nargs="*", help="config overrides key=value")
+  args = p.parse_args(argv)
+  logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+  for noisy in ("absl", "jax", "orbax"):
+    logging.getLogger(noisy).setLevel(logging.WARNING)
+
+  from decompgail_jax.train import mesh as mesh_lib
+  mesh_lib.maybe_initialize_distributed()
+  from decompgail_jax.configlib import load_config
+  from decompgail_jax.train import gail
+
+  config = load_config(args.config, args.overrides)
+  result = gail.train_and_evaluate(config, args.workdir, init=args.init)
+  m = result.last_metrics
+  keys = ("disc/loss", "disc/policy_score_mean", "reward/mean", "bc/loss", "eval/metametric")
+  summary = " ".join(f"{k}={m[k]:.4g}" for k in keys if k in m)
+  print(f"train_gail: iteration {result.iteration}/{config.gail.num_iterations} {summary} "
+        f"checkpoints={result.checkpoint_dir}", file=sys.stderr)
+  return 0 if result.stopped_by is None else 128 + int(result.stopped_by)
+
+
+if __name__ == "__main__":
+  run(main)

@@ -1,0 +1,286 @@
+"""One GAIL batch as pure functions: expert / policy sequences, discriminator scores and loss, rewards,
+and the PPO + BC objective (paper Algorithm 1).
+
+Shapes: S scenes, R rollouts per scene, A agents, T = 18 token steps, D = 16 decisions (tokens
+2..17, the steps a rollout predicts), K neighbour slots, V vocabulary, H features. The expert
+sequence is the tokenized log of the SIMULATED agents (real and valid at the current step, as
+the rollout engine simulates), so expert and policy samples cover the same agents. A score at
+step t sees the token taken at step t. Everything arrives and leaves as logits.
+
+  data = jax.vmap(lambda s, r: prepare_scene(policy_params, model, table, s, r))(scenes, rollouts)
+  expert, policy = disc_scores(disc, disc_params, data)      # Scores [S, A, D] / [S, R, A, D]
+  r, r_social = rewards(policy, data.policy, loss_cfg)             # [S, R, A, D]
+"""
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from decompgail_jax.models.agent_decoder import AgentInputs
+from decompgail_jax.models.discriminator import DiscOutput, pair_graph
+from decompgail_jax.models.map_encoder import MapFeatures
+from decompgail_jax.models.policy import SmartPolicy, agent_inputs
+from decompgail_jax.rl import penalties, ppo
+from decompgail_jax.rl import rewards as rw
+from decompgail_jax.sim import sampling
+from decompgail_jax.sim.config import RolloutConfig
+from decompgail_jax.sim.rollout import NUM_HISTORY_TOKENS, RolloutOutput
+from decompgail_jax.tokens import agent as agent_tok
+from decompgail_jax.tokens import map as map_tok
+from decompgail_jax.tokens.map import MapTokens
+from decompgail_jax.train.gail_config import GailLossConfig
+
+H0 = NUM_HISTORY_TOKENS  # first scored token step (2)
+
+
+@flax.struct.dataclass
+class SceneData:
+  """One scene's GAIL inputs (a leading S when vmapped).
+
+  map_tokens: MapTokens; map_feats: MapFeatures of the policy's map encoder (stop_gradient).
+  expert: AgentInputs [A, T], the tokenized log of the simulated agents.
+  policy: AgentInputs [R, A, T], the rollouts (token indices, poses, validity the model was fed).
+  bc_inputs: AgentInputs [A, T], the tokenized log of every real agent (BC, as in pretraining);
+  bc_targets: i32 [A, T], bc_mask: bool [A, T] (recovery targets, smart_catk.md 7.1).
+  actions: i32 [R, A, D] decisions; old_logp, old_value: f32 [R, A, D] from the rollout.
+  valid_expert: bool [A, D]; valid_policy: bool [R, A, D] (scored agent steps; False in padding scenes).
+  """
+  map_tokens: MapTokens
+  map_feats: MapFeatures
+  expert: AgentInputs
+  policy: AgentInputs
+  bc_inputs: AgentInputs
+  bc_targets: jnp.ndarray
+  bc_mask: jnp.ndarray
+  actions: jnp.ndarray
+  old_logp: jnp.ndarray
+  old_value: jnp.ndarray
+  valid_expert: jnp.ndarray
+  valid_policy: jnp.ndarray
+
+
+@flax.struct.dataclass
+class Scores:
+  """Discriminator scores on the D scored steps, leading dims `...` ([S] expert, [S, R] policy).
+
+  scene_logit f32 [..., A, D] (PS-GAIL: D's logit); inter_logit f32 [..., A, D, K] or None;
+  pair_idx i32 / pair_mask bool / pair_dist f32 [..., A, D, K]: the neighbour set (pair_mask
+  includes the ego's validity); valid bool [..., A, D].
+  """
+  scene_logit: jnp.ndarray
+  inter_logit: jnp.ndarray | None
+  pair_idx: jnp.ndarray
+  pair_mask: jnp.ndarray
+  pair_dist: jnp.ndarray
+  valid: jnp.ndarray
+
+
+def prepare_scene(policy_params, model: SmartPolicy, table: agent_tok.VocabTable, scene, ro: RolloutOutput,
+                  ok=True, heading_threshold: float = 1.5) -> SceneData:
+  """One scene (no batch axis) and its rollouts (RolloutOutput fields without S) -> SceneData."""
+  tokens = agent_tok.tokenize_scene(scene, table, heading_threshold)
+  mt = map_tok.map_tokens(scene)
+  mf = jax.lax.stop_gradient(model.apply({"params": policy_params}, mt, method=SmartPolicy.encode_map))
+  sim = ro.agent_valid
+  expert = agent_inputs(tokens, table, scene.agent_shape, valid=tokens.valid & sim[:, None])
+  policy = jax.vmap(lambda i, p, h, v: agent_inputs(tokens, table, scene.agent_shape, pos=p, heading=h, valid=v,
+                                                    idx=i))(ro.idx, ro.pos, ro.heading, ro.valid)
+  bc_inputs = agent_inputs(tokens, table, scene.agent_shape)
+  target, mask = agent_tok.recovery_targets(table, tokens.agent_type, tokens.pos, tokens.heading, tokens.valid,
+                                            tokens.gt_pos_raw, tokens.gt_head_raw, tokens.gt_valid_raw)
+  ok = jnp.asarray(ok, bool)
+  return SceneData(map_tokens=mt, map_feats=mf, expert=expert, policy=policy, bc_inputs=bc_inputs,
+                   bc_targets=target, bc_mask=mask & scene.agent_mask[:, None] & ok,
+                   actions=ro.idx[..., H0:], old_logp=ro.log_prob, old_value=ro.value,
+                   valid_expert=expert.valid[:, H0:] & ok, valid_policy=ro.valid[..., H0:] & ok)
+
+
+# ------------------------------------------------------------------------------------------------
+# Discriminator.
+
+def _apply(disc, params, mf: MapFeatures, inp: AgentInputs, x=None) -> DiscOutput:
+  v = {"params": params}
+  if x is None:
+    return disc.apply(v, mf, inp)
+  return disc.apply(v, mf, inp, x, method="score")
+
+
+def _stack(expert, policy):
+  """expert [S, ...] and policy [S, R, ...] pytrees -> [S, R + 1, ...] (the expert at index 0)."""
+  return jax.tree.map(lambda e, p: jnp.concatenate([e[:, None], p], 1), expert, policy)
+
+
+def disc_outputs(disc, params, data: SceneData, x_expert=None, x_policy=None) -> tuple[DiscOutput, DiscOutput]:
+  """Full-sequence outputs: expert [S, A, T, ...], policy [S, R, A, T, ...] (optional node inputs x).
+
+  Both go through ONE vmapped call (the expert sequence stacked in front of the rollouts), so the
+  discriminator is traced, differentiated and compiled once."""
+  inp = _stack(data.expert, data.policy)
+  x = None if x_expert is None else _stack(x_expert, x_policy)
+
+  def scene(mf, seqs, xs):
+    if xs is None:
+      return jax.vmap(lambda i: _apply(disc, params, mf, i))(seqs)
+    return jax.vmap(lambda i, xx: _apply(disc, params, mf, i, xx))(seqs, xs)
+
+  out = jax.vmap(scene)(data.map_feats, inp, x)
+  return jax.tree.map(lambda a: a[:, 0], out), jax.tree.map(lambda a: a[:, 1:], out)
+
+
+def scored(out: DiscOutput, valid) -> Scores:
+  """The D scored steps (tokens 2..17) of full-sequence outputs; valid bool [..., A, D]."""
+  pairs = lambda a: a[..., H0:, :]  # [..., A, T, K] -> [..., A, D, K]
+  inter = None if out.inter_logit is None else pairs(out.inter_logit)
+  return Scores(scene_logit=out.scene_logit[..., H0:], inter_logit=inter, pair_idx=pairs(out.pairs.idx),
+                pair_mask=pairs(out.pairs.mask) & valid[..., None], pair_dist=pairs(out.pairs.rel[..., 0]),
+                valid=valid)
+
+
+def disc_scores(disc, params, data: SceneData) -> tuple[Scores, Scores]:
+  """Scores of the expert [S, A, D] and policy [S, R, A, D] sequences."""
+  e, p = disc_outputs(disc, params, data)
+  return scored(e, data.valid_expert), scored(p, data.valid_policy)
+
+
+def interaction_weights(s: Scores, cfg: GailLossConfig):
+  """w_ij [..., A, D, K] (decay alpha exp(-d/beta) or mean), 0 on padded pairs."""
+  return rw.pair_weights(s.pair_dist, s.pair_mask, cfg.interaction_weighting, cfg.w_alpha, cfg.w_beta)
+
+
+def _terms(s: Scores, cfg: GailLossConfig):
+  """(scene logits or None, interaction logits or None, weights or None) under the ablation switches."""
+  decomposed = s.inter_logit is not None
+  scene = s.scene_logit if (cfg.scene_realism or not decomposed) else None
+  if decomposed and cfg.interaction_realism:
+    return scene, s.inter_logit, interaction_weights(s, cfg)
+  return scene, None, None
+
+
+def step_logit(out: DiscOutput, valid, cfg: GailLossConfig):
+  """Per agent step, all T steps: the weighted sum of the enabled logit terms, 0 where not scored.
+
+  (what gradient penalties differentiate: f32 [..., A, T]; valid bool [..., A, D])."""
+  s = scored(out, valid)
+  scene, inter, w = _terms(s, cfg)
+  z = jnp.zeros(s.valid.shape, jnp.float32)
+  if scene is not None:
+    z = z + scene
+  if inter is not None:
+    z = z + jnp.sum(w * inter, -1)
+  z = jnp.where(s.valid, z, 0.0)
+  pad = [(0, 0)] * (z.ndim - 1) + [(H0, 0)]
+  return jnp.pad(z, pad)
+
+
+def gradient_penalty(disc, params, data: SceneData, e_out: DiscOutput, p_out: DiscOutput, cfg: GailLossConfig,
+                     key) -> jnp.ndarray:
+  """cfg.gradient_penalty w.r.t. the node inputs (stop_gradient), one row per agent step.
+
+  R1 differentiates at the expert sequences, R2 at the policy sequences, WGAN-GP at
+  interpolations between an expert and a policy sequence's node inputs, in the policy sequence's
+  graph. Rows of unscored steps have zero gradient and count in the mean (as padding).
+  """
+  kind = cfg.gradient_penalty
+  if kind == "none":
+    return jnp.zeros((), jnp.float32)
+  xe = jax.lax.stop_gradient(e_out.embedding)  # [S, A, T, H]
+  xp = jax.lax.stop_gradient(p_out.embedding)  # [S, R, A, T, H]
+  H = xe.shape[-1]
+  if kind == "r1":
+    def d_fn(rows):
+      x = rows.reshape(xe.shape)
+      out = jax.vmap(lambda mf, inp, xx: _apply(disc, params, mf, inp, xx))(data.map_feats, data.expert, x)
+      return step_logit(out, data.valid_expert, cfg).reshape(-1)
+    x_real, x_fake = xe.reshape(-1, H), xe.reshape(-1, H)
+  else:
+    def d_fn(rows):
+      x = rows.reshape(xp.shape)
+      out = jax.vmap(lambda mf, inp, xx: jax.vmap(lambda i, x1: _apply(disc, params, mf, i, x1))(inp, xx))(
+          data.map_feats, data.policy, x)
+      return step_logit(out, data.valid_policy, cfg).reshape(-1)
+    x_real = jnp.broadcast_to(xe[:, None], xp.shape).reshape(-1, H)
+    x_fake = xp.reshape(-1, H)
+  return penalties.gradient_penalty(kind, d_fn, x_real, x_fake, key)
+
+
+def disc_loss(params, disc, data: SceneData, cfg: GailLossConfig, key) -> tuple[jnp.ndarray, dict]:
+  """BCE (expert 1, policy 0; interaction terms weighted by w_ij) + gp_weight x gradient penalty.
+
+  Returns (loss, aux) with aux["expert"], aux["policy"]: the Scores (before this update)."""
+  e_out, p_out = disc_outputs(disc, params, data)
+  e, p = scored(e_out, data.valid_expert), scored(p_out, data.valid_policy)
+  es, ei, we = _terms(e, cfg)
+  ps, pi, wp = _terms(p, cfg)
+  bce, parts = rw.discriminator_bce(es, ps, ei, pi, we, wp, e.valid, p.valid)
+  gp = gradient_penalty(disc, params, data, e_out, p_out, cfg, key)
+  loss = bce + cfg.gp_weight * gp
+  aux = {"expert": jax.lax.stop_gradient(e), "policy": jax.lax.stop_gradient(p), "bce": bce, "gp": gp}
+  aux.update(parts)
+  return loss, aux
+
+
+# ------------------------------------------------------------------------------------------------
+# Rewards.
+
+def social_graph(policy_inputs: AgentInputs, valid, cfg: GailLossConfig):
+  """The social reward's neighbour set over rollouts `policy_inputs` [S, R, A, T] (valid [S, R, A, D]):
+  (idx i32, mask bool, dist f32) [S, R, A, D, K]."""
+  g = jax.vmap(jax.vmap(lambda inp: pair_graph(inp.pos.astype(jnp.float32), inp.heading.astype(jnp.float32),
+                                               inp.valid, cfg.social_k, cfg.social_radius)))(policy_inputs)
+  mask = g.mask[..., H0:, :] & valid[..., None]
+  return g.idx[..., H0:, :], mask, g.rel[..., H0:, :, 0]
+
+
+def rewards(policy: Scores, policy_inputs: AgentInputs, cfg: GailLossConfig) -> tuple[jnp.ndarray, jnp.ndarray]:
+  """(agent reward r, social reward r_S) f32 [S, R, A, D], 0 where not valid.
+
+  policy: the rollouts' Scores [S, R, A, D]; policy_inputs: their sequences (`SceneData.policy`).
+  Decomposed: r = -log(1 - S) - sum_j w_ij log(1 - I) under the switches; PS-GAIL: r = -log(1 - D).
+  r_S = r + sum_j lambda_ij r_j over the social neighbour set (lambda: decay / mean / none)."""
+  scene, inter, w = _terms(policy, cfg)
+  r = rw.agent_reward(scene, inter, w, policy.valid)
+  idx, mask, dist = social_graph(policy_inputs, policy.valid, cfg)
+  lam = rw.pair_weights(dist, mask, cfg.social_weighting, cfg.lambda_alpha, cfg.lambda_beta)
+  return r, jnp.where(policy.valid, rw.social_reward(r, lam, idx), 0.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Policy.
+
+def _entropy(logits):
+  logp = jax.nn.log_softmax(logits.astype(jnp.float32), -1)
+  return -jnp.sum(jnp.exp(logp) * logp, -1)
+
+
+def policy_loss(params, model: SmartPolicy, data: SceneData, adv, returns, cfg: GailLossConfig,
+                rcfg: RolloutConfig) -> tuple[jnp.ndarray, dict]:
+  """PPO clipped surrogate + value_weight x value loss + bc_weight x BC cross-entropy - entropy bonus.
+
+  adv, returns f32 [S, R, A, D]. The new log-probs come from a teacher-forced forward over each
+  rollout's token sequence (position t predicts token t+1, so decisions are positions 1..16),
+  under the rollout's distribution (`rcfg`). With a frozen map encoder its features are the
+  precomputed ones; `cfg.unfreeze_map` re-encodes the map with gradients."""
+  v = {"params": params}
+
+  def scene(d: SceneData):
+    mf = model.apply(v, d.map_tokens, method=SmartPolicy.encode_map) if cfg.unfreeze_map else d.map_feats
+    # The BC sequence rides along the rollouts as index 0: one traced forward for both.
+    seqs = jax.tree.map(lambda b, p: jnp.concatenate([b[None], p], 0), d.bc_inputs, d.policy)
+    out = jax.vmap(lambda inp: model.apply(v, mf, inp, method=SmartPolicy.forward))(seqs)
+    logits = out.logits[1:, :, H0 - 1:-1]  # [R, A, D, V]: position t predicts token t + 1
+    return (sampling.log_prob(logits, d.actions, rcfg), out.value[1:, :, H0 - 1:-1], _entropy(logits),
+            out.logits[0])
+
+  logp, value, ent, bc_logits = jax.vmap(scene)(data)
+  valid = data.valid_policy
+  pg, aux = ppo.clipped_surrogate(logp, data.old_logp, adv, valid, cfg.clip)
+  vl = ppo.value_loss(value, returns, valid)
+  entropy = ppo.masked_mean(ent, valid)
+  n = jnp.maximum(data.bc_mask.sum(), 1.0)
+  labels = optax.smooth_labels(jax.nn.one_hot(data.bc_targets, bc_logits.shape[-1]), cfg.label_smoothing)
+  bc = jnp.sum(optax.softmax_cross_entropy(bc_logits.astype(jnp.float32), labels) * data.bc_mask) / n
+  loss = pg + cfg.value_weight * vl + cfg.bc_weight * bc - cfg.entropy_weight * entropy
+  aux.update(policy_loss=pg, value_loss=vl, entropy=entropy, bc_loss=bc)
+  return loss, aux

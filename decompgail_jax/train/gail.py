@@ -1,0 +1,442 @@
+"""DecompGAIL / PS-GAIL fine-tuning: the train state, the ONE jitted iteration and the loop.
+
+One iteration (paper Algorithm 1, Table 3: fresh rollouts every step, one update each):
+  1. rollouts of the current policy (the rollout engine, full softmax at temperature 1),
+  2. one discriminator update (its own AdamW, lr 1e-4) on expert vs policy sequences,
+  3. rewards from the discriminator's scores (before its update, as Algorithm 1 orders it),
+     social rewards, GAE over the 16 decisions,
+  4. one PPO + value + BC update of the policy (AdamW lr 5e-5, wd 0.01; the map encoder frozen
+     by optax masking unless `gail.unfreeze_map`).
+It is jitted over a ('data',) mesh: scene batch sharded, state replicated and donated.
+
+`train_and_evaluate(config, workdir, init)` restores a BC checkpoint (`init`, a bin/train_bc
+workdir) to start, or resumes from the newest checkpoint in `workdir` exactly: the state holds
+both params, both optimizer states, the step and the loop key; iteration n uses
+fold_in(key, n) and the n-th training batch.
+
+JSONL keys (every `log_every` iterations): disc/{expert,policy}_{scene,inter}_{mean,std} (scores
+in [0, 1]; PS-GAIL has no inter keys and its "scene" is D), disc/policy_score_{mean,std} (S, or
+D), disc/loss, disc/bce, disc/gp, reward/mean, reward/std (the social reward PPO optimises),
+reward/agent_mean, ppo/{clip_fraction,approx_kl,entropy,value_loss,policy_loss}, bc/loss,
+steps_per_sec; every `eval_every`: eval/<WOSAC field> and eval/<bucket> on a fixed validation subset.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+import math
+import signal
+import time
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+
+from decompgail_jax.data import scene as scene_lib
+from decompgail_jax.errors import UserError
+from decompgail_jax.models import discriminator as disc_lib
+from decompgail_jax.models.map_encoder import MapFeatures
+from decompgail_jax.models.policy import SmartPolicy, agent_inputs
+from decompgail_jax.models.presets import ModelConfig
+from decompgail_jax.rl import gae as gae_lib
+from decompgail_jax.rl import gail_batch as gb
+from decompgail_jax.rl import ppo
+from decompgail_jax.sim import rollout as rollout_lib
+from decompgail_jax.sim.config import RolloutConfig
+from decompgail_jax.tokens import agent as agent_tok
+from decompgail_jax.tokens import map as map_tok
+from decompgail_jax.train import checkpointing, mesh as mesh_lib, metrics_log, optim
+from decompgail_jax.train.bc import StopSignals, TrainingDivergedError
+from decompgail_jax.train.gail_config import GailLossConfig
+
+_log = logging.getLogger(__name__)
+
+
+@flax.struct.dataclass
+class GailState:
+  """Everything a GAIL run needs to continue exactly (replicated over the mesh).
+
+  step: i32 [] iterations done; policy_params / disc_params: pytrees; policy_opt_state /
+  disc_opt_state: their optimizer states; key: typed key [] (iteration n uses fold_in(key, n)).
+  """
+  step: jax.Array
+  policy_params: Any
+  policy_opt_state: Any
+  disc_params: Any
+  disc_opt_state: Any
+  key: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class GailSpec:
+  """Every static setting of the jitted iteration (hashable: it keys the compiled-function cache)."""
+  model: ModelConfig
+  disc: disc_lib.DiscConfig
+  rollout: RolloutConfig
+  loss: GailLossConfig
+  policy_optim: optim.OptimConfig
+  disc_optim: optim.OptimConfig
+  heading_threshold: float = 1.5
+
+  @classmethod
+  def from_config(cls, config: ml_collections.ConfigDict) -> "GailSpec":
+    g = config.gail
+    try:
+      return cls(model=ModelConfig.from_config(config.model), disc=disc_lib.DiscConfig.from_config(config.disc),
+                 rollout=RolloutConfig.from_config(config.rollout), loss=GailLossConfig.from_config(g),
+                 policy_optim=optim.OptimConfig.from_config(g.policy_optim, int(g.num_iterations)),
+                 disc_optim=optim.OptimConfig.from_config(g.disc_optim, int(g.num_iterations)),
+                 heading_threshold=float(config.tokens.heading_threshold))
+    except (ValueError, TypeError) as e:
+      raise UserError(f"config: {e}") from None
+
+
+def policy_tx(spec: GailSpec) -> optax.GradientTransformation:
+  """The policy's AdamW; with a frozen map encoder its params get exactly zero updates (no decay)."""
+  tx = optim.make_optimizer(spec.policy_optim)
+  if spec.loss.unfreeze_map:
+    return tx
+  labels = lambda params: {k: jax.tree.map(lambda _: "frozen" if k == "map_encoder" else "train", v)
+                           for k, v in params.items()}
+  return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
+
+
+def disc_tx(spec: GailSpec) -> optax.GradientTransformation:
+  return optim.make_optimizer(spec.disc_optim)
+
+
+def init_state(policy_params, disc_params, spec: GailSpec, key) -> GailState:
+  """Pure: both optimizer states initialised, step 0."""
+  return GailState(step=jnp.zeros((), jnp.int32), policy_params=policy_params,
+                   policy_opt_state=policy_tx(spec).init(policy_params), disc_params=disc_params,
+                   disc_opt_state=disc_tx(spec).init(disc_params), key=key)
+
+
+# ----------------------------------------------------------------------------------------------
+# The iteration (pure; jitted by `make_iteration_fn`).
+
+def _mean_std(x, mask):
+  m = ppo.masked_mean(x, mask)
+  return m, jnp.sqrt(ppo.masked_mean((x - m) ** 2, mask))
+
+
+def score_stats(expert: gb.Scores, policy: gb.Scores) -> dict:
+  """disc/* score statistics (sigmoid of the logits, over valid agent steps / pairs)."""
+  out = {}
+  for who, s in (("expert", expert), ("policy", policy)):
+    out[f"disc/{who}_scene_mean"], out[f"disc/{who}_scene_std"] = _mean_std(jax.nn.sigmoid(s.scene_logit), s.valid)
+    if s.inter_logit is not None:
+      out[f"disc/{who}_inter_mean"], out[f"disc/{who}_inter_std"] = _mean_std(jax.nn.sigmoid(s.inter_logit),
+                                                                              s.pair_mask)
+  out["disc/policy_score_mean"] = out["disc/policy_scene_mean"]
+  out["disc/policy_score_std"] = out["disc/policy_scene_std"]
+  return out
+
+
+def gail_iteration(state: GailState, batch, table: agent_tok.VocabTable, *, spec: GailSpec
+                   ) -> tuple[GailState, dict]:
+  """One fine-tuning iteration on a batch (loader `Batch`: scene [S, ...], mask [S])."""
+  model = SmartPolicy(spec.model)
+  disc = disc_lib.make_discriminator(spec.disc)
+  lc = spec.loss
+  key = jax.random.fold_in(state.key, state.step)
+  k_roll, k_gp = jax.random.split(key)
+  scenes = batch.scene
+  ro = rollout_lib.rollout(state.policy_params, model, scenes, rollout_lib.scene_keys(k_roll, scenes.scenario_index),
+                           spec.rollout, table)
+  data = jax.vmap(lambda s, r, ok: gb.prepare_scene(state.policy_params, model, table, s, r, ok,
+                                                    spec.heading_threshold))(scenes, ro, batch.mask)
+
+  # Discriminator: one update.
+  (d_loss, d_aux), d_grads = jax.value_and_grad(gb.disc_loss, has_aux=True)(state.disc_params, disc, data, lc, k_gp)
+  d_updates, d_opt = disc_tx(spec).update(d_grads, state.disc_opt_state, state.disc_params)
+  disc_params = optax.apply_updates(state.disc_params, d_updates)
+
+  # Rewards (scores before the update) and GAE over the 16 decisions.
+  r_agent, r_social = gb.rewards(d_aux["policy"], data.policy, lc)
+  valid = data.valid_policy
+  adv, ret = gae_lib.gae(r_social, data.old_value, jnp.zeros(valid.shape[:-1], jnp.float32), valid,
+                         lc.gamma, lc.gae_lambda)
+  if lc.normalize_advantages:
+    adv = ppo.normalize_advantages(adv, valid)
+  adv, ret = jax.lax.stop_gradient(adv), jax.lax.stop_gradient(ret)
+
+  # Policy: one PPO + value + BC update.
+  (p_loss, p_aux), p_grads = jax.value_and_grad(gb.policy_loss, has_aux=True)(
+      state.policy_params, model, data, adv, ret, lc, spec.rollout)
+  p_updates, p_opt = policy_tx(spec).update(p_grads, state.policy_opt_state, state.policy_params)
+  policy_params = optax.apply_updates(state.policy_params, p_updates)
+
+  metrics = score_stats(d_aux["expert"], d_aux["policy"])
+  r_mean, r_std = _mean_std(r_social, valid)
+  metrics.update({
+      "disc/loss": d_loss, "disc/bce": d_aux["bce"], "disc/gp": d_aux["gp"], "disc/grad_norm": optax.tree.norm(d_grads),
+      "reward/mean": r_mean, "reward/std": r_std, "reward/agent_mean": ppo.masked_mean(r_agent, valid),
+      "ppo/clip_fraction": p_aux["clip_fraction"], "ppo/approx_kl": p_aux["approx_kl"],
+      "ppo/entropy": p_aux["entropy"], "ppo/value_loss": p_aux["value_loss"], "ppo/policy_loss": p_aux["policy_loss"],
+      "ppo/loss": p_loss, "ppo/grad_norm": optax.tree.norm(p_grads), "bc/loss": p_aux["bc_loss"],
+      "ppo/num_steps": jnp.sum(valid.astype(jnp.float32)),
+  })
+  for k in ("scene_loss", "inter_loss"):
+    if k in d_aux:
+      metrics[f"disc/{k}"] = d_aux[k]
+  new_state = state.replace(step=state.step + 1, policy_params=policy_params, policy_opt_state=p_opt,
+                            disc_params=disc_params, disc_opt_state=d_opt)
+  return new_state, metrics
+
+
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+
+
+@functools.lru_cache(maxsize=8)
+def make_iteration_fn(spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile: bool = False):
+  """`gail_iteration` jitted over the mesh: run(state, batch, table) -> (state, metrics).
+
+  Batch sharded on 'data' (S a multiple of the mesh size), state and table replicated, state
+  donated. Cached per (spec, mesh, fast_compile), so runs in one process with equal settings
+  compile once. fast_compile: XLA backend optimisation level 0 (CPU: about half the compile
+  time, slower steps; for smoke runs and tests)."""
+  rep, data = mesh_lib.replicated(mesh), mesh_lib.batch_sharded(mesh)
+  return jax.jit(functools.partial(gail_iteration, spec=spec), in_shardings=(rep, data, rep),
+                 out_shardings=(rep, rep), donate_argnums=0, compiler_options=FAST_COMPILE if fast_compile else None)
+
+
+# ----------------------------------------------------------------------------------------------
+# Set-up helpers.
+
+def template_inputs(config: ml_collections.ConfigDict, table: agent_tok.VocabTable, hidden: int):
+  """Zero inputs of one scene at the configured sizes: (map tokens, MapFeatures, AgentInputs)."""
+  d = config.data
+  shapes = scene_lib.scene_shapes(d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points,
+                                  d.max_signal_lanes, d.num_steps)
+  scene = scene_lib.Scene.from_dict({k: jnp.zeros(s, dt) for k, (s, dt) in shapes.items()})
+  tokens = agent_tok.tokenize_scene(scene, table)
+  mt = map_tok.map_tokens(scene)
+  M = mt.pos.shape[0]
+  mf = MapFeatures(feat=jnp.zeros((M, hidden), jnp.float32), pos=mt.pos, theta=mt.theta, mask=mt.mask)
+  return mt, mf, agent_inputs(tokens, table, scene.agent_shape)
+
+
+def _check_like(got, want, where: str) -> None:
+  """Same tree paths and shapes, else a one-line UserError naming the first difference."""
+  g = {jax.tree_util.keystr(p): tuple(np.shape(x)) for p, x in jax.tree_util.tree_flatten_with_path(got)[0]}
+  w = {jax.tree_util.keystr(p): tuple(x.shape) for p, x in jax.tree_util.tree_flatten_with_path(want)[0]}
+  for k in sorted(set(g) | set(w)):
+    if g.get(k) != w.get(k):
+      raise UserError(f"{where}: parameter {k} has shape {g.get(k)} but config.model wants {w.get(k)} "
+                      f"(make config.model match the BC run's)")
+
+
+@functools.lru_cache(maxsize=4)
+def _eval_rollout_fn(model_cfg: ModelConfig, rcfg: RolloutConfig, mesh):
+  return rollout_lib.make_rollout_fn(SmartPolicy(model_cfg), rcfg, mesh)
+
+
+def load_eval_scenes(cache: str, num: int, batch: int) -> list:
+  """The first `num` real scenes of a validation cache (numpy Scenes, a fixed subset)."""
+  from decompgail_jax.data.loader import SceneLoader
+  out = []
+  for b in SceneLoader(cache, batch, train=False, device_put=False, read_threads=1, device_prefetch=0):
+    for i in np.flatnonzero(np.asarray(b.mask)):
+      out.append(jax.tree.map(lambda a, i=i: np.asarray(a[i]), b.scene))
+      if len(out) >= num:
+        return out
+  return out
+
+
+def evaluate_policy(params, spec_model: ModelConfig, rcfg: RolloutConfig, table, scenes: list, mesh, seed: int,
+                    batch: int) -> dict[str, float]:
+  """WOSAC metrics (JAX) of the policy's rollouts on `scenes`: {"eval/<field>": value}."""
+  from decompgail_jax.metrics import evaluate as ev
+  from decompgail_jax.metrics.wosac import Rollouts
+  run = _eval_rollout_fn(spec_model, rcfg, mesh)
+  n = mesh.size
+  bs = max(n, (batch // n) * n)
+  key = jax.random.key(seed)
+  rolls = []
+  for b0 in range(0, len(scenes), bs):
+    part = scenes[b0:b0 + bs]
+    part = part + [part[-1]] * (bs - len(part))
+    sb = mesh_lib.shard_batch(jax.tree.map(lambda *a: np.stack(a), *part), mesh)
+    out = jax.device_get(run(params, sb, rollout_lib.scene_keys(key, sb.scenario_index), table))
+    for i in range(min(bs, len(scenes) - b0)):
+      rolls.append(Rollouts(x=out.x[i], y=out.y[i], z=out.z[i], heading=out.heading_10hz[i]))
+  res = ev.evaluate_rollouts(scenes, rolls, "2025", scenario_ids=[str(int(s.scenario_index)) for s in scenes])
+  m = {f"eval/{k}": float(v) for k, v in res["aggregate"].items()}
+  m.update({f"eval/{k}": float(v) for k, v in res["buckets"].items()})
+  return m
+
+
+# ----------------------------------------------------------------------------------------------
+# The loop.
+
+@dataclasses.dataclass(frozen=True)
+class GailResult:
+  """How a run ended: the state, iterations done, the stopping signal (None: finished or
+  `max_iterations` reached), the last logged metrics and the checkpoint directory."""
+  state: Any
+  iteration: int
+  stopped_by: int | None
+  last_metrics: dict
+  checkpoint_dir: str
+
+
+def _check_finite(m: dict, it: int, ckpt: checkpointing.Checkpointer) -> None:
+  bad = {k: v for k, v in m.items() if k in ("disc/loss", "ppo/loss", "ppo/grad_norm", "disc/grad_norm")
+         and not math.isfinite(float(v))}
+  if bad:
+    last = ckpt.latest_step()
+    where = f"last good checkpoint: step {last} in {ckpt.directory}" if last is not None else "no checkpoint yet"
+    raise TrainingDivergedError(f"non-finite {', '.join(f'{k}={v}' for k, v in bad.items())} at iteration {it}; "
+                                f"stopped without saving; {where} (lower gail.policy_optim.learning_rate)")
+
+
+def initial_state(config, spec: GailSpec, init: str | None, table, vocab_hash: str, mesh) -> tuple[GailState, Any]:
+  """(state from the BC checkpoint `init` + a fresh discriminator, abstract state) on the mesh."""
+  model = SmartPolicy(spec.model)
+  disc = disc_lib.make_discriminator(spec.disc)
+  mt, mf, inp = template_inputs(config, table, spec.model.hidden_dim)
+  p_shapes = jax.eval_shape(lambda k: model.init(k, mt, inp)["params"], jax.random.key(0))
+  d_shapes = disc_lib.param_shapes(disc, mf, inp)
+  key = jax.random.key(int(config.gail.seed))
+  abstract = jax.eval_shape(lambda p, d, k: init_state(p, d, spec, k), p_shapes, d_shapes, key)
+  rep = mesh_lib.replicated(mesh)
+  abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=rep), abstract)
+  if init is None:
+    return None, abstract
+  pparams = checkpointing.restore_params(init, config.gail.init_step, vocab_hash=vocab_hash)
+  _check_like(pparams, p_shapes, f"{init}")
+  dparams = disc_lib.init_params(disc, int(config.gail.seed), mf, inp)
+  pparams, dparams = jax.device_put((pparams, dparams), rep)
+  state = jax.jit(lambda p, d, k: init_state(p, d, spec, k), out_shardings=rep)(pparams, dparams, key)
+  return state, abstract
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, init: str | None = None,
+                       mesh: jax.sharding.Mesh | None = None, stop: StopSignals | None = None,
+                       max_iterations: int | None = None) -> GailResult:
+  """Fine-tunes (or resumes) in `workdir`: checkpoints, metrics.jsonl, tb/ and a progress bar.
+
+  init: a BC workdir / checkpoint dir (needed unless `workdir` already has a checkpoint, which
+  wins). max_iterations: stop (with a checkpoint) after this many iterations of this call."""
+  from decompgail_jax.data.loader import SceneLoader
+  from decompgail_jax.train.smart_task import load_vocabulary
+
+  g = config.gail
+  mesh = mesh_lib.make_mesh() if mesh is None else mesh
+  mesh_lib.per_device_batch(int(g.global_batch), 1, mesh.size)
+  spec = GailSpec.from_config(config)
+  vocab = load_vocabulary(config.tokens)
+  if spec.model.vocab_size != vocab.size:
+    raise UserError(f"config: model.vocab_size={spec.model.vocab_size} but the vocabulary has {vocab.size} tokens")
+  table = jax.device_put(agent_tok.vocab_table(vocab), mesh_lib.replicated(mesh))
+  ckpt = checkpointing.Checkpointer(workdir, config=config, vocab_hash=vocab.content_hash, keep=int(g.keep),
+                                    keep_best=1, best_metric="eval/metametric", best_mode="max")
+  try:
+    latest = ckpt.latest_step()
+    if latest is not None:
+      _, abstract = initial_state(config, spec, None, table, vocab.content_hash, mesh)
+      state = ckpt.restore(latest, abstract, vocab_hash=vocab.content_hash)
+      _log.info("resumed from %s/%d", ckpt.directory, latest)
+    else:
+      if not init:
+        raise UserError(f"{workdir}: no GAIL checkpoint to resume; pass --init BC_WORKDIR to start from BC")
+      state, _ = initial_state(config, spec, init, table, vocab.content_hash, mesh)
+    return _loop(config, spec, state, table, ckpt, mesh, workdir, stop, max_iterations, SceneLoader)
+  finally:
+    ckpt.close()
+
+
+def _loop(config, spec, state, table, ckpt, mesh, workdir, stop, max_iterations, SceneLoader) -> GailResult:
+  g = config.gail
+  it = int(jax.device_get(state.step))
+  num = int(g.num_iterations)
+  end = num if max_iterations is None else min(num, it + int(max_iterations))
+  step_fn = make_iteration_fn(spec, mesh, bool(g.fast_compile))
+  lcfg = config.data.loader
+  loader = SceneLoader(g.train_cache, int(g.global_batch), seed=int(g.seed), train=True, device_put=False,
+                       start_batch=it, read_threads=lcfg.read_threads, read_buffer=lcfg.read_buffer,
+                       device_prefetch=lcfg.device_prefetch, worker_count=lcfg.worker_count)
+  eval_scenes = None
+  if int(g.eval_every) > 0 and g.eval_cache:
+    eval_scenes = load_eval_scenes(g.eval_cache, int(g.eval_num_scenes), int(g.eval_batch))
+  eval_rcfg = RolloutConfig.from_config(config.eval_rollout)
+  logger = metrics_log.MetricsLogger(workdir, num, it, tensorboard=g.tensorboard, progress=g.progress, desc="gail")
+  stop = StopSignals() if stop is None else stop
+  stopped_by, last = None, {}
+  batches = iter(loader)
+  try:
+    with stop:
+      while it < end:
+        t0 = time.perf_counter()
+        batch = mesh_lib.shard_batch(next(batches), mesh)
+        state, m = step_fn(state, batch, table)
+        m = {k: float(v) for k, v in jax.device_get(m).items()}
+        it += 1
+        _check_finite(m, it, ckpt)
+        m["steps_per_sec"] = 1.0 / max(time.perf_counter() - t0, 1e-9)
+        logger.advance()
+        stop_now = stop.stop_requested()
+        final = it == num
+        eval_m = None
+        if eval_scenes and (it % int(g.eval_every) == 0 or final):
+          eval_m = evaluate_policy(state.policy_params, spec.model, eval_rcfg, table, eval_scenes, mesh,
+                                   int(g.eval_seed), int(g.eval_batch))
+          logger.write(it, eval_m)
+          last.update(eval_m)
+        if it % int(g.log_every) == 0 or final or stop_now:
+          logger.write(it, m)
+          last.update(m)
+        if it % int(g.checkpoint_every) == 0 or it == end or eval_m is not None or stop_now:
+          ckpt.save(it, state, metrics=eval_m)
+        if stop_now:
+          stopped_by = stop.received if stop.received is not None else int(signal.SIGTERM)
+          logger.message(f"gail: stopped by signal {stopped_by} at iteration {it}; checkpoint in {ckpt.directory}")
+          break
+    ckpt.wait()
+  finally:
+    logger.close()
+  return GailResult(state=state, iteration=it, stopped_by=stopped_by, last_metrics=last, checkpoint_dir=ckpt.directory)
+
+
+# ----------------------------------------------------------------------------------------------
+# Research code.
+
+@dataclasses.dataclass(frozen=True)
+class GailRun:
+  """A restored GAIL run: its config and spec, the modules, the vocabulary table and both params."""
+  config: ml_collections.ConfigDict
+  spec: GailSpec
+  model: SmartPolicy
+  disc: Any
+  table: agent_tok.VocabTable
+  policy_params: Any
+  disc_params: Any
+  step: int
+
+
+def load_run(workdir: str, step: int | None = None) -> GailRun:
+  """Restores a bin/train_gail workdir's checkpoint (default: the latest) on the first local device."""
+  from decompgail_jax.train.smart_task import load_vocabulary
+
+  ckpt = checkpointing.Checkpointer(workdir, keep_best=0, read_only=True)
+  try:
+    step = ckpt.latest_step() if step is None else int(step)
+    if step is None:
+      raise UserError(f"{workdir}: no GAIL checkpoint found")
+    config = ml_collections.ConfigDict(ckpt.read_config(step))
+    spec = GailSpec.from_config(config)
+    vocab = load_vocabulary(config.tokens)
+    table = agent_tok.vocab_table(vocab)
+    mesh = mesh_lib.make_mesh(jax.local_devices()[:1])
+    _, abstract = initial_state(config, spec, None, table, vocab.content_hash, mesh)
+    state = ckpt.restore(step, abstract, vocab_hash=vocab.content_hash)
+  finally:
+    ckpt.close()
+  return GailRun(config=config, spec=spec, model=SmartPolicy(spec.model), disc=disc_lib.make_discriminator(spec.disc),
+                 table=table, policy_params=state.policy_params, disc_params=state.disc_params, step=step)

@@ -1,0 +1,156 @@
+"""GAIL fine-tuning end to end at tiny sizes (configs/decompgail.py:ROOT,tiny): bin/train_gail from a
+tiny BC checkpoint writes the documented JSONL keys; resume equals uninterrupted bit for bit; one
+iteration on 8 fake CPU devices equals the single-device one; the docs/gail.md snippet runs.
+
+The 8-device iteration compiles once for the module (`make_iteration_fn` is cached per spec and
+mesh); the single-device comparison compiles a second time."""
+import os
+import re
+
+import jax
+import numpy as np
+import pytest
+
+from decompgail_jax.cli import train_gail as cli
+from decompgail_jax.configlib import load_config
+from decompgail_jax.data import cache
+from decompgail_jax.data.loader import SceneLoader
+from decompgail_jax.data.scene import Scene, dummy_scene
+from decompgail_jax.models.policy import SmartPolicy, fast_init
+from decompgail_jax.tokens import agent as agent_tok
+from decompgail_jax.train import checkpointing, gail, mesh as mesh_lib, metrics_log, optim
+from decompgail_jax.train.bc import default_train_config
+from decompgail_jax.train.smart_task import load_vocabulary
+from decompgail_jax.train.state import TrainState
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+KEYS = ["disc/expert_scene_mean", "disc/expert_scene_std", "disc/policy_scene_mean", "disc/policy_scene_std",
+        "disc/expert_inter_mean", "disc/expert_inter_std", "disc/policy_inter_mean", "disc/policy_inter_std",
+        "disc/policy_score_mean", "disc/policy_score_std", "disc/loss", "reward/mean", "reward/std",
+        "ppo/clip_fraction", "ppo/approx_kl", "ppo/entropy", "ppo/value_loss", "ppo/policy_loss", "bc/loss"]
+
+
+def _scene(rng, index: int) -> Scene:
+  """A dummy scene with a road edge (the metrics need one) and its index."""
+  d = dummy_scene(rng, max_agents=8, max_map_tokens=32, max_edge_points=16, max_lane_points=16, max_signal_lanes=2,
+                  num_real_agents=6).to_dict()
+  d["edge_xyz"] = np.stack([np.linspace(-60, 60, 16), np.full(16, -45.0), np.zeros(16)], -1).astype(np.float32)
+  d["edge_poly"] = np.zeros(16, np.int32)
+  d["scenario_index"] = np.int32(index)
+  return Scene.from_dict(d)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+  """A cache (8 training, 2 validation scenes), a tiny BC checkpoint and the tiny GAIL config."""
+  root = tmp_path_factory.mktemp("cache")
+  for split, n in (("training", 8), ("validation", 2)):
+    os.makedirs(root / split)
+    rng = np.random.default_rng(n)
+    cache.write_shard(str(root / split / f"s0{cache.SHARD_SUFFIX}"), [cache.encode_scene(_scene(rng, i)) for i in range(n)])
+  spec_arg = os.path.join(ROOT, f"configs/decompgail.py:{root},tiny")
+  config = load_config(spec_arg)
+  # A BC checkpoint as bin/train_bc writes it (params drawn by fast_init; BC itself is tested elsewhere).
+  vocab = load_vocabulary(config.tokens)
+  table = agent_tok.vocab_table(vocab)
+  model = SmartPolicy(gail.GailSpec.from_config(config).model)
+  mt, _, inp = gail.template_inputs(config, table, config.model.hidden_dim)
+  params = fast_init(model, 0, mt, inp)["params"]
+  tx = optim.policy_optimizer(default_train_config())
+  bc_dir = tmp_path_factory.mktemp("bc")
+  ck = checkpointing.Checkpointer(str(bc_dir), config=config, vocab_hash=vocab.content_hash, keep_best=0,
+                                  async_save=False)
+  ck.save(3, TrainState(step=jax.numpy.int32(3), params=params, opt_state=tx.init(params), key=jax.random.key(0)))
+  ck.close()
+  return dict(root=root, spec_arg=spec_arg, config=config, bc=str(bc_dir), params=params, vocab=vocab)
+
+
+@pytest.mark.slow
+def test_bin_train_gail_writes_the_documented_keys(world, tmp_path):
+  wd = tmp_path / "gail"
+  rc = cli.main(["--config", world["spec_arg"], "--init", world["bc"], "--workdir", str(wd)])
+  assert rc == 0
+  rows = metrics_log.read_jsonl(str(wd / "metrics.jsonl"))
+  train = [r for r in rows if "disc/loss" in r]
+  evals = [r for r in rows if "eval/metametric" in r]
+  assert [r["step"] for r in train] == [1, 2] and [r["step"] for r in evals] == [2]
+  for r in train:
+    missing = [k for k in KEYS if not isinstance(r.get(k), float)]
+    assert not missing, missing
+    for k in ("disc/policy_scene_mean", "disc/expert_inter_mean"):
+      assert 0.0 < r[k] < 1.0
+    assert r["reward/mean"] > 0.0  # softplus terms are positive
+    # Teacher-forced log-probs reproduce the rollout's: the first (only) PPO epoch starts at ratio 1.
+    assert r["ppo/clip_fraction"] == 0.0 and abs(r["ppo/approx_kl"]) < 1e-4
+  assert 0.0 < evals[0]["eval/metametric"] <= 1.0 and "eval/min_average_displacement_error" in evals[0]
+  ck = checkpointing.Checkpointer(str(wd), read_only=True)
+  assert ck.all_steps() == [1, 2]
+  ck.close()
+  # The policy moved away from the BC init, the frozen map encoder did not.
+  run = gail.load_run(str(wd))
+  bc = world["params"]
+  same = lambda a, b: all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
+                          zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+  assert same(run.policy_params["map_encoder"], bc["map_encoder"])
+  assert not same(run.policy_params["agent_decoder"], bc["agent_decoder"])
+  world["gail_workdir"] = str(wd)
+
+
+def _leaves(state):
+  return [np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+          for x in jax.tree.leaves(jax.device_get(state))]
+
+
+@pytest.mark.slow
+def test_resume_equals_uninterrupted(world, tmp_path):
+  config = load_config(world["spec_arg"], ["gail.eval_every=0"])
+  full = gail.train_and_evaluate(config, str(tmp_path / "a"), init=world["bc"])
+  part = gail.train_and_evaluate(config, str(tmp_path / "b"), init=world["bc"], max_iterations=1)
+  assert full.iteration == 2 and part.iteration == 1
+  resumed = gail.train_and_evaluate(config, str(tmp_path / "b"), init=None)  # resumes from checkpoint 1
+  assert resumed.iteration == 2
+  for x, y in zip(_leaves(full.state), _leaves(resumed.state)):
+    np.testing.assert_array_equal(x, y)
+  a = metrics_log.read_jsonl(str(tmp_path / "a" / "metrics.jsonl"))
+  b = metrics_log.read_jsonl(str(tmp_path / "b" / "metrics.jsonl"))
+  assert [r["disc/loss"] for r in a] == [r["disc/loss"] for r in b]
+
+
+@pytest.mark.slow
+def test_sharded_iteration_equals_single_device(world):
+  config = world["config"]
+  spec = gail.GailSpec.from_config(config)
+  table = agent_tok.vocab_table(world["vocab"])
+  batch = next(iter(SceneLoader(config.gail.train_cache, 8, seed=int(config.gail.seed), device_put=False,
+                                read_threads=1, device_prefetch=0)))
+  out = {}
+  for n in (8, 1):
+    mesh = mesh_lib.make_mesh(jax.devices()[:n])
+    state, _ = gail.initial_state(config, spec, world["bc"], table, world["vocab"].content_hash, mesh)
+    fn = gail.make_iteration_fn(spec, mesh, True)
+    t = jax.device_put(table, mesh_lib.replicated(mesh))
+    state, m = fn(state, mesh_lib.shard_batch(batch, mesh), t)
+    out[n] = (jax.device_get(state), jax.device_get(m))
+  (s8, m8), (s1, m1) = out[8], out[1]
+  for k in KEYS:
+    np.testing.assert_allclose(m8[k], m1[k], rtol=2e-4, atol=1e-5, err_msg=k)
+  for x, y in zip(jax.tree.leaves((s8.policy_params, s8.disc_params)), jax.tree.leaves((s1.policy_params, s1.disc_params))):
+    np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_research_snippet(world):
+  if "gail_workdir" not in world:
+    pytest.skip("needs test_bin_train_gail_writes_the_documented_keys")
+  text = open(os.path.join(ROOT, "docs", "gail.md")).read()
+  snippet = re.search(r"gail-snippet-begin -->\n```python\n(.*?)```", text, re.S).group(1)
+  env = {"workdir": world["gail_workdir"]}
+  exec(compile(snippet, "docs/gail.md", "exec"), env)
+  S, I, r, rs = env["scene_realism"], env["interaction_realism"], env["r"], env["r_social"]
+  R = world["config"].rollout.num_rollouts
+  assert S.shape == (2, R, 8, 16) and I.shape[:4] == (2, R, 8, 16) and r.shape == rs.shape == (2, R, 8, 16)
+  valid = np.asarray(env["policy"].valid)
+  S, r = np.asarray(S), np.asarray(r)
+  assert ((S > 0) & (S < 1))[valid].all() and (r[valid] > 0).all() and (r[~valid] == 0).all()
+  # r = -log(1 - S) - sum_j w_ij log(1 - I_ij) >= -log(1 - S)
+  assert (r[valid] >= -np.log1p(-S[valid]) - 1e-5).all()
