@@ -6,14 +6,13 @@ CACHE_ROOT holds `training/` and `validation/` caches written by bin/preprocess.
 `:CACHE_ROOT,tiny` / `,mini` pick another model preset. Everything is overridable, e.g.
 `train.global_batch=32 train.grad_accum_steps=2 train.num_steps=20000`.
 """
-import importlib.resources
 import os
 
 import ml_collections
 
 from decompgail_jax.data.config import default_data_config
 from decompgail_jax.models.presets import model_config
-from decompgail_jax.tokens.config import tokens_config
+from decompgail_jax.tokens.config import synthetic_tokens_config
 from decompgail_jax.train.bc import default_train_config
 
 
@@ -21,14 +20,7 @@ def get_config(arg=None):
   root, _, preset = (arg or "cache").partition(",")
   c = ml_collections.ConfigDict()
   c.data = default_data_config()
-  c.tokens = tokens_config()
-  # The committed vocabulary of the synthetic world (bin/build_vocab on the 400-scene training split:
-  #   bin/build_vocab --cache data/cache/training --output decompgail_jax/assets/vocab_synthetic.npz \
-  #     tokens.tolerance.ped=0.02 tokens.tolerance.cyc=0.03
-  # synthetic pedestrians and cyclists move too smoothly to fill 2048 disks at 0.05 m).
-  c.tokens.tolerance.ped = 0.02
-  c.tokens.tolerance.cyc = 0.03
-  c.tokens.vocab_path = str(importlib.resources.files("decompgail_jax") / "assets" / "vocab_synthetic.npz")
+  c.tokens = synthetic_tokens_config()  # the committed vocabulary of the synthetic world
   c.model = model_config(preset or "nano")
   c.model.vocab_size = c.tokens.vocab_size
   c.train = default_train_config()

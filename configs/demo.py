@@ -30,11 +30,11 @@ def get_config(arg=None):
   c.max_tracks = 32
   c.data_overrides = ["data.max_agents=32", "data.max_map_tokens=512"]
   # Evaluation: scenes of the validation split and rollouts per scene (WOSAC: 32).
-  c.eval_scenes = 8 if quick else 32
+  c.eval_scenes = 4 if quick else 16
   c.num_rollouts = 32
   c.rollout_batch = 4
   # BC pretraining of the nano preset.
-  c.bc_steps = 60 if quick else 600
+  c.bc_steps = 20 if quick else 150
   c.bc_batch = 4
   # Fine-tunes: method name -> config file spec (relative to the repository root).
   c.methods = ml_collections.ConfigDict({
@@ -44,8 +44,8 @@ def get_config(arg=None):
   })
   c.gail_batch = 4
   c.gail_overrides = []
-  c.gail_iterations = 4 if quick else 40
-  c.gail_eval_every = 2 if quick else 10
-  c.gail_eval_scenes = 4 if quick else 8
+  c.gail_iterations = 3 if quick else 20
+  c.gail_eval_every = 3 if quick else 5
+  c.gail_eval_scenes = 2 if quick else 4
   c.figure_scenes = 2
   return c

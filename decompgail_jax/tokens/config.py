@@ -44,3 +44,19 @@ def box_sizes(cfg: ml_collections.ConfigDict) -> tuple[tuple[float, float], ...]
 
 def tolerances(cfg: ml_collections.ConfigDict) -> tuple[float, ...]:
   return tuple(float(cfg.tolerance[n]) for n in TYPE_NAMES)
+
+
+def synthetic_tokens_config() -> ml_collections.ConfigDict:
+  """The tokens of the synthetic world: the committed vocabulary `decompgail_jax/assets/vocab_synthetic.npz`.
+
+  Built from the 400-scene synthetic training split with
+    bin/build_vocab --cache data/cache/training --output decompgail_jax/assets/vocab_synthetic.npz \\
+      tokens.tolerance.ped=0.02 tokens.tolerance.cyc=0.03
+  (synthetic pedestrians and cyclists move too smoothly to fill 2048 disks at 0.05 m).
+  """
+  import importlib.resources
+  c = tokens_config()
+  c.tolerance.ped = 0.02
+  c.tolerance.cyc = 0.03
+  c.vocab_path = str(importlib.resources.files("decompgail_jax") / "assets" / "vocab_synthetic.npz")
+  return c

@@ -22,7 +22,7 @@ import ml_collections
 from decompgail_jax.data.config import default_data_config
 from decompgail_jax.models.presets import model_config
 from decompgail_jax.sim.config import rollout_config
-from decompgail_jax.tokens.config import tokens_config
+from decompgail_jax.tokens.config import synthetic_tokens_config
 
 VARIANTS = ("womd", "no_scene", "no_interaction", "mean_interaction", "no_social", "mean_social", "wgan_gp", "r1",
             "r2", "unfreeze_map", "k5", "k10", "all", "tiny")
@@ -97,6 +97,7 @@ def _apply_variant(c: ml_collections.ConfigDict, v: str) -> None:
   elif v == "tiny":
     c.data.update(dict(max_agents=8, max_map_tokens=32, max_edge_points=16, max_lane_points=16, max_signal_lanes=2))
     c.tokens.vocab_size = 32
+    c.tokens.vocab_path = ""  # a small kinematic vocabulary built at start-up
     c.model.update(dict(vocab_size=32, num_agent_layers=1, num_map_layers=1, num_freq_bands=8, hidden_dim=32,
                         head_dim=8, k_map_map=8, k_map_agent=8, k_agent_agent=4))
     c.disc.update(dict(hidden_dim=32, num_heads=4, head_dim=8, num_freq_bands=8, mlp_embed_width=32, mlp_width=32,
@@ -122,7 +123,7 @@ def gail_config(arg: str | None, kind: str = "decomposed") -> ml_collections.Con
   root = "cache"
   c = ml_collections.ConfigDict()
   c.data = default_data_config()
-  c.tokens = tokens_config()
+  c.tokens = synthetic_tokens_config()  # as configs/bc_nano.py, so its checkpoint restores
   c.model = model_config("nano")
   c.model.vocab_size = c.tokens.vocab_size
   c.model.dropout = 0.0
