@@ -1,6 +1,6 @@
 """GAIL fine-tuning end to end at tiny sizes (configs/decompgail.py:ROOT,tiny): bin/train_gail from a
 tiny BC checkpoint writes the documented JSONL keys; resume equals uninterrupted bit for bit; one
-iteration on 8 fake CPU devices equals the single-device one; the docs/gail.md snippet runs.
+iteration on 8 fake CPU devices equals the single-device one; the README snippet runs.
 
 The 8-device iteration compiles once for the module (`make_iteration_fn` is cached per spec and
 mesh); the single-device comparison compiles a second time."""
@@ -142,10 +142,10 @@ def test_sharded_iteration_equals_single_device(world):
 def test_research_snippet(world):
   if "gail_workdir" not in world:
     pytest.skip("needs test_bin_train_gail_writes_the_documented_keys")
-  text = open(os.path.join(ROOT, "docs", "gail.md")).read()
+  text = open(os.path.join(ROOT, "README.md")).read()
   snippet = re.search(r"gail-snippet-begin -->\n```python\n(.*?)```", text, re.S).group(1)
   env = {"workdir": world["gail_workdir"]}
-  exec(compile(snippet, "docs/gail.md", "exec"), env)
+  exec(compile(snippet, "README.md", "exec"), env)
   S, I, r, rs = env["scene_realism"], env["interaction_realism"], env["r"], env["r_social"]
   R = world["config"].rollout.num_rollouts
   assert S.shape == (2, R, 8, 16) and I.shape[:4] == (2, R, 8, 16) and r.shape == rs.shape == (2, R, 8, 16)

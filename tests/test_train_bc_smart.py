@@ -1,5 +1,5 @@
 """End to end on the real model at tiny sizes: BC over a cache of dummy scenes, then the README's
-"Use from research code" snippet (docs/training.md) executed verbatim on the checkpoint."""
+"Use from research code" snippet (README.md) executed verbatim on the checkpoint."""
 import os
 import re
 
@@ -56,10 +56,10 @@ def test_bc_nano_end_to_end(bc_run):
 @pytest.mark.slow
 def test_research_code_snippet(bc_run):
   _, workdir, result = bc_run
-  text = open(os.path.join(ROOT, "docs", "training.md")).read()
+  text = open(os.path.join(ROOT, "README.md")).read()
   snippet = re.search(r"research-snippet-begin -->\n```python\n(.*?)```", text, re.S).group(1)
   env = {"workdir": str(workdir)}
-  exec(compile(snippet, "docs/training.md", "exec"), env)
+  exec(compile(snippet, "README.md", "exec"), env)
   logits, next_token, map_feat = env["logits"], env["next_token"], env["map_feat"]
   assert logits.shape == (2, 8, 18, 32) and next_token.shape == (2, 8, 18)
   assert map_feat.shape[:2] == (2, 32) and np.isfinite(np.asarray(logits)).all()
