@@ -1,0 +1,102 @@
+"""bin/benchmark rollout: closed-loop rollout throughput of the jitted engine, after compilation.
+
+  bin/benchmark rollout [--presets nano,tiny] [--agents 32,64,128] [--rollouts 32] [--scenes 1]
+      [--map-tokens 2048] [--repeats 2] [--vocab 2048]
+
+For each preset and agent count: S synthetic scenes (`dummy_scene`: all agents real, M map tokens),
+a random-init policy and a 2048-token kinematic vocabulary; compiles `make_rollout_fn` once
+(compile time reported apart), then times `repeats` calls (the best is reported). Prints
+scenes/s, agent-steps/s (simulated agents x rollouts x 16 decisions per second), XLA's memory
+estimate of the compiled call (arguments + outputs + temporaries) and the process peak RSS.
+Peer reference (issue 6): CAT-K's PyTorch SMART-tiny needs ~55 s for 32 rollouts of a 50-agent
+scene with 2121 map tokens on the same 2 cores; the last line is `speedup_vs_catk=<float>` for
+the tiny preset at the agent count closest to 50 (32 rollouts of one scene vs 55 s).
+"""
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+
+import jax
+import numpy as np
+
+CATK_TINY_32_ROLLOUTS_S = 55.0  # CAT-K SMART-tiny, 32 sequential rollouts, 50 agents, 2121 map tokens, 2 cores
+CATK_AGENTS = 50
+
+
+def _scenes(num_scenes: int, agents: int, map_tokens: int, seed: int = 0):
+  from decompgail_jax.data.loader import stack_scenes
+  from decompgail_jax.data.scene import dummy_scene
+
+  rng = np.random.default_rng(seed)
+  return stack_scenes([dummy_scene(rng, agents, map_tokens) for _ in range(num_scenes)])
+
+
+def bench_one(preset: str, agents: int, rollouts: int, num_scenes: int, map_tokens: int, vocab: int,
+              repeats: int) -> dict:
+  from decompgail_jax.sim import fixtures
+  from decompgail_jax.sim.config import RolloutConfig
+  from decompgail_jax.sim.rollout import make_rollout_fn, scene_keys
+  from decompgail_jax.train.mesh import make_mesh
+
+  table = fixtures.kinematic_table(vocab)
+  scenes = _scenes(num_scenes, agents, map_tokens)
+  model, params = fixtures.init_policy(fixtures.model_cfg(preset, vocab_size=vocab), table,
+                                       jax.tree.map(lambda a: a[0], scenes))
+  mesh = make_mesh() if num_scenes % jax.device_count() == 0 else None
+  fn = make_rollout_fn(model, RolloutConfig(num_rollouts=rollouts), mesh)
+  keys = scene_keys(jax.random.key(0), scenes.scenario_index)
+  t0 = time.perf_counter()
+  compiled = fn.lower(params, scenes, keys, table).compile()
+  compile_s = time.perf_counter() - t0
+  mem = compiled.memory_analysis()
+  est = None
+  if mem is not None:
+    est = (mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes) / 2**20
+  best = float("inf")
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(params, scenes, keys, table))
+    best = min(best, time.perf_counter() - t0)
+  steps = num_scenes * rollouts * agents * 16
+  return dict(preset=preset, agents=agents, rollouts=rollouts, scenes=num_scenes, map_tokens=map_tokens,
+              compile_s=compile_s, run_s=best, scenes_per_s=num_scenes / best, agent_steps_per_s=steps / best,
+              xla_mem_mib=est, peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="benchmark rollout", description=__doc__.splitlines()[0])
+  p.add_argument("--presets", default="nano,tiny")
+  p.add_argument("--agents", default="32,64,128")
+  p.add_argument("--rollouts", type=int, default=32)
+  p.add_argument("--scenes", type=int, default=1)
+  p.add_argument("--map-tokens", type=int, default=2048)
+  p.add_argument("--vocab", type=int, default=2048)
+  p.add_argument("--repeats", type=int, default=2)
+  a = p.parse_args(argv)
+  print(f"devices: {jax.device_count()} x {jax.devices()[0].platform}; rollouts={a.rollouts} scenes={a.scenes} "
+        f"map_tokens={a.map_tokens} vocab={a.vocab}", flush=True)
+  rows = []
+  for preset in a.presets.split(","):
+    for agents in (int(x) for x in a.agents.split(",")):
+      r = bench_one(preset, agents, a.rollouts, a.scenes, a.map_tokens, a.vocab, a.repeats)
+      rows.append(r)
+      mem = "n/a" if r["xla_mem_mib"] is None else f"{r['xla_mem_mib']:.0f}"
+      print(f"{preset:5s} agents={agents:4d} compile={r['compile_s']:7.1f}s run={r['run_s']:8.2f}s "
+            f"scenes/s={r['scenes_per_s']:8.3f} agent-steps/s={r['agent_steps_per_s']:10.0f} "
+            f"xla_mem={mem}MiB peak_rss={r['peak_rss_mib']:.0f}MiB", flush=True)
+  tiny = [r for r in rows if r["preset"] == "tiny"]
+  if tiny and a.rollouts == 32:
+    r = min(tiny, key=lambda r: (abs(r["agents"] - CATK_AGENTS), r["agents"]))
+    per_scene = r["run_s"] / r["scenes"]
+    print(f"tiny at {r['agents']} agents: {per_scene:.2f} s per scene (32 rollouts) vs CAT-K ~{CATK_TINY_32_ROLLOUTS_S:.0f} s "
+          f"at {CATK_AGENTS} agents")
+    print(f"speedup_vs_catk={CATK_TINY_32_ROLLOUTS_S / per_scene:.2f}")
+  else:
+    print("speedup_vs_catk=nan (needs the tiny preset and --rollouts 32)")
+  return 0
+
+
+if __name__ == "__main__":
+  raise SystemExit(main())

@@ -1,0 +1,251 @@
+"""bin/rollout: closed-loop rollouts of raw WOMD scenarios -> the rollout `.npz` or a WOSAC submission.
+
+  bin/rollout (--checkpoint DIR [--step latest|best|N] | --config FILE[:ARG] --random-init [--set K=V ...])
+      --scenarios GLOB [GLOB ...] --output FILE [--num-rollouts 32] [--batch-size B] [--seed S]
+      [--top-k 48] [--temperature 1.0] [--distribution top_k|full] [--log-replay]
+      [--metadata configs/submission.py] [--meta K=V ...] [--agent-buckets 32,64,128]
+
+Reads the TFRecords, preprocesses every scenario on the fly (`scene_from_scenario` with the
+config's `data` settings), rolls every sim agent (each track valid at the current step) out with
+the policy (`decompgail_jax.sim.rollout`, one jitted call per batch, scenes sharded over all
+devices), and writes OUTPUT: `.npz` (x, y, z, heading [S, R, A, 80], object_id [S, A],
+scenario_id [S]) or, for `.binproto` / `.tar.gz`, a WOSAC submission (needs 32 rollouts; metadata
+from --metadata, the parameter count from the params). Scene s uses the key fold_in(key(seed),
+s), s its position in the input order, so the output does not depend on --batch-size. Batches are
+cut to the smallest agent bucket that holds their agents (one compilation per bucket).
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+from tqdm import tqdm
+
+from decompgail_jax.cli.common import make_parser, run
+from decompgail_jax.errors import UserError
+
+DEFAULT_METADATA = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "configs",
+                                                 "submission.py"))
+
+
+def _parse(argv):
+  p = make_parser("rollout", __doc__.splitlines()[0])
+  src = p.add_mutually_exclusive_group(required=True)
+  src.add_argument("--checkpoint", help="training workdir, its checkpoints/ folder or one step folder")
+  src.add_argument("--config", help="config FILE.py[:ARG] with model / tokens / data sections (with --random-init)")
+  p.add_argument("--step", default="latest", help="checkpoint step: latest (default), best or an integer")
+  p.add_argument("--random-init", action="store_true", help="random params (with --config): smoke tests, timing")
+  p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides of --config fields")
+  p.add_argument("--scenarios", required=True, nargs="+", help="WOMD scenario TFRecord files or globs")
+  p.add_argument("--output", required=True, help="OUT.npz, or OUT.binproto / OUT.tar.gz for a submission")
+  p.add_argument("--num-rollouts", type=int, default=32)
+  p.add_argument("--batch-size", type=int, default=0, help="scenes per jitted call (default: the device count)")
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--top-k", type=int, default=None, help="default: the config's rollout.top_k, else 48")
+  p.add_argument("--temperature", type=float, default=None)
+  p.add_argument("--distribution", choices=("top_k", "full"), default=None)
+  p.add_argument("--log-replay", action="store_true", help="feed the tokenized log instead of samples")
+  p.add_argument("--agent-buckets", default="32,64,128", help="agent-axis sizes to cut batches to ('' = none)")
+  p.add_argument("--metadata", default=DEFAULT_METADATA, help="submission metadata config (for .binproto/.tar.gz)")
+  p.add_argument("--meta", nargs="*", default=[], metavar="KEY=VALUE", help="overrides of --metadata fields")
+  p.add_argument("--fast-compile", action="store_true", help="XLA optimisation level 0: quicker compiles, slower "
+                 "runs (tests and smoke runs)")
+  p.add_argument("--no-progress", action="store_true")
+  return p.parse_args(argv)
+
+
+def _load_policy(args):
+  """(config, model, params, vocab table, vocab) from --checkpoint or --config --random-init."""
+  import jax
+  import jax.numpy as jnp
+  import ml_collections
+
+  from decompgail_jax.configlib import load_config
+  from decompgail_jax.data import scene as scene_lib
+  from decompgail_jax.models.policy import SmartPolicy, agent_inputs
+  from decompgail_jax.models.presets import ModelConfig
+  from decompgail_jax.tokens import agent as agent_tok
+  from decompgail_jax.tokens import map as map_tok
+  from decompgail_jax.train import checkpointing
+  from decompgail_jax.train.smart_task import load_vocabulary
+
+  if args.checkpoint:
+    if args.random_init or args.set:
+      raise UserError("--random-init and --set go with --config, not --checkpoint")
+    config = ml_collections.ConfigDict(checkpointing.read_checkpoint_config(args.checkpoint, _step(args.step)))
+  else:
+    if not args.random_init:
+      raise UserError("--config needs --random-init (to roll out trained params, give --checkpoint DIR)")
+    config = load_config(args.config, args.set)
+  for section in ("model", "tokens", "data"):
+    if section not in config:
+      raise UserError(f"{args.checkpoint or args.config}: config has no '{section}' section")
+  vocab = load_vocabulary(config.tokens)
+  try:
+    mcfg = ModelConfig.from_config(config.model)
+  except (TypeError, ValueError) as e:
+    raise UserError(f"{args.checkpoint or args.config}: model config: {e}") from None
+  if mcfg.vocab_size != vocab.size:
+    raise UserError(f"config: model.vocab_size={mcfg.vocab_size} but the vocabulary has {vocab.size} tokens")
+  model = SmartPolicy(mcfg)
+  table = agent_tok.vocab_table(vocab)
+  if args.checkpoint:
+    params = checkpointing.restore_params(args.checkpoint, _step(args.step), vocab_hash=vocab.content_hash)
+  else:
+    d = config.data
+    shapes = scene_lib.scene_shapes(8, 16, 4, 4, 2, int(d.num_steps))
+    scene = scene_lib.Scene.from_dict({k: jnp.zeros(s, dt) for k, (s, dt) in shapes.items()})
+
+    @jax.jit
+    def init(key, scene, table):  # jitted: an eager Flax init dispatches every op separately
+      tok = agent_tok.tokenize_scene(scene, table)
+      return model.init({"params": key}, map_tok.map_tokens(scene), agent_inputs(tok, table, scene.agent_shape))["params"]
+
+    params = init(jax.random.key(args.seed), scene, table)
+  return config, model, params, table
+
+
+def _step(step):
+  if step in (None, "latest", "best"):
+    return step
+  try:
+    return int(step)
+  except ValueError:
+    raise UserError(f"--step: {step!r} is not latest, best or an integer") from None
+
+
+def _rollout_cfg(args, config):
+  from decompgail_jax.sim.config import RolloutConfig, rollout_config
+
+  base = rollout_config()
+  if "rollout" in config:
+    base.update(dict(config.rollout))
+  over = {"num_rollouts": args.num_rollouts, "teacher_forced": bool(args.log_replay) or bool(base.teacher_forced),
+          "heading_threshold": float(config.tokens.get("heading_threshold", base.heading_threshold))}
+  for name in ("top_k", "temperature", "distribution"):
+    if getattr(args, name) is not None:
+      over[name] = getattr(args, name)
+  try:
+    return RolloutConfig.from_config(base, **over)
+  except ValueError as e:
+    raise UserError(f"rollout settings: {e}") from None
+
+
+def _buckets(text: str, max_agents: int) -> list[int]:
+  try:
+    b = sorted({int(x) for x in text.split(",") if x.strip()})
+  except ValueError:
+    raise UserError(f"--agent-buckets: {text!r} is not a comma-separated list of integers") from None
+  if any(x < 1 for x in b):
+    raise UserError(f"--agent-buckets: sizes must be >= 1, got {text!r}")
+  return [x for x in b if x < max_agents] + [max_agents]
+
+
+def _cut_agents(scenes, n: int):
+  """A stacked numpy Scene with its agent axis (axis 1 of every agent_* field) cut to n slots."""
+  d = scenes.to_dict()
+  d = {k: (v[:, :n] if k.startswith("agent_") else v) for k, v in d.items()}
+  return type(scenes).from_dict(d)
+
+
+def _metadata(args, params):
+  from decompgail_jax import submission
+  from decompgail_jax.configlib import load_config
+  from decompgail_jax.train.checkpointing import count_params
+
+  md = dict(load_config(args.metadata, args.meta))
+  md.pop("scenarios_per_shard", None)
+  md["num_model_parameters"] = submission.format_num_params(count_params(params))
+  submission.check_metadata(md, source=args.metadata)  # before the (long) rollouts, not after
+  return md
+
+
+def main(argv) -> int:
+  args = _parse(argv)
+  out_path = args.output
+  want_sub = out_path.endswith((".binproto", ".tar.gz"))
+  if not want_sub and not out_path.endswith(".npz"):
+    raise UserError(f"--output: {out_path!r} must end in .npz, .binproto or .tar.gz")
+  parent = os.path.dirname(os.path.abspath(out_path))
+  if not os.path.isdir(parent):
+    raise FileNotFoundError(f"{out_path}: directory {parent} does not exist")
+  if args.num_rollouts < 1:
+    raise UserError(f"--num-rollouts: must be >= 1, got {args.num_rollouts}")
+  if want_sub and args.num_rollouts != 32:
+    raise UserError(f"--num-rollouts: a WOSAC submission needs exactly 32 rollouts, got {args.num_rollouts}")
+  if args.batch_size < 0:
+    raise UserError(f"--batch-size: must be >= 1, got {args.batch_size}")
+
+  import jax
+
+  from decompgail_jax import submission
+  from decompgail_jax.cli.export_submission import scenario_files
+  from decompgail_jax.data.loader import data_mesh, empty_scene_like, stack_scenes
+  from decompgail_jax.data.preprocess import count_records, scene_from_scenario
+  from decompgail_jax.data.scenario import read_scenarios
+  from decompgail_jax.sim.output import concat_arrays, rollout_arrays
+  from decompgail_jax.sim.rollout import make_rollout_fn, scene_keys
+
+  files = scenario_files(args.scenarios)
+  config, model, params, table = _load_policy(args)
+  rcfg = _rollout_cfg(args, config)
+  md = _metadata(args, params) if want_sub else None
+  n_dev = jax.device_count()
+  batch = args.batch_size or n_dev
+  batch = -(-batch // n_dev) * n_dev  # a multiple of the device count
+  mesh = data_mesh()
+  run_fn = make_rollout_fn(model, rcfg, mesh,
+                           {"xla_backend_optimization_level": 0} if args.fast_compile else None)
+  buckets = _buckets(args.agent_buckets, int(config.data.max_agents))
+  base_key = jax.random.key(args.seed)
+  params = jax.device_put(params, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+
+  total = sum(count_records(f) for f in files)
+  bar = tqdm(total=total, desc="rollout", unit="scenario", disable=args.no_progress, file=sys.stderr)
+  parts, sim_ids, pending = [], {}, []
+
+  def flush():
+    if not pending:
+      return
+    scenes = [s for s, _ in pending]
+    ids = [i for _, i in pending]
+    n_real = len(scenes)
+    scenes += [empty_scene_like(scenes[0])] * (batch - n_real)
+    stacked = stack_scenes(scenes)
+    need = int(stacked.agent_mask.sum(1).max())
+    stacked = _cut_agents(stacked, next(b for b in buckets if b >= need))
+    keys = scene_keys(base_key, stacked.scenario_index)
+    out = run_fn(params, stacked, keys, table)
+    keep = np.arange(batch) < n_real
+    parts.append(rollout_arrays(jax.device_get(out), stacked, ids + [""] * (batch - n_real), keep))
+    bar.update(n_real)
+    pending.clear()
+
+  index = 0
+  for path in files:
+    for rec, sc in read_scenarios(path):
+      if sc.scenario_id in sim_ids:
+        raise UserError(f"{path} record {rec}: scenario {sc.scenario_id} appears twice in the scenario files")
+      scene = scene_from_scenario(sc, config.data, index)
+      sim_ids[sc.scenario_id] = submission.sim_agent_ids_of(sc)
+      pending.append((scene, sc.scenario_id))
+      index += 1
+      if len(pending) == batch:
+        flush()
+  flush()
+  bar.close()
+  if not parts:
+    raise UserError(f"{args.scenarios[0]}: no scenarios found")
+  rollouts = concat_arrays(parts)
+  submission.validate_rollouts(rollouts, sim_ids, n_rollouts=rcfg.num_rollouts, where=out_path)
+  if want_sub:
+    submission.write_submission(rollouts, md, out_path, progress=not args.no_progress)
+  else:
+    submission.save_rollouts_npz(out_path, rollouts)
+  print(f"rollout: {len(sim_ids)} scenarios x {rcfg.num_rollouts} rollouts -> {out_path}", file=sys.stderr)
+  return 0
+
+
+if __name__ == "__main__":
+  run(main)

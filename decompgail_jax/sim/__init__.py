@@ -1,0 +1,1 @@
+"""Closed-loop simulation: token sampling and the jit-able, device-sharded rollout engine."""
