@@ -43,7 +43,8 @@ def get_config(arg=None):
       "PS-GAIL (5)": "configs/ps_gail.py:k5",
   })
   c.gail_batch = 4
-  c.gail_overrides = []
+  # XLA optimisation level 0 for the iteration: on CPU it halves compile time for a small runtime cost.
+  c.gail_overrides = ["gail.fast_compile=True"]
   c.gail_iterations = 3 if quick else 20
   c.gail_eval_every = 3 if quick else 5
   c.gail_eval_scenes = 2 if quick else 4
