@@ -14,7 +14,7 @@ from decompgail_jax.train import bc, checkpointing, mesh as mesh_lib, metrics_lo
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["data.max_agents=8", "data.max_map_tokens=32", "data.max_edge_points=16", "data.max_lane_points=16",
-        "data.max_signal_lanes=2", "tokens.vocab_size=32", "model.vocab_size=32", "model.num_agent_layers=1",
+        "data.max_signal_lanes=2", "tokens.vocab_size=32", "tokens.vocab_path=''", "model.vocab_size=32", "model.num_agent_layers=1",
         "model.num_map_layers=1", "model.num_freq_bands=8", "model.hidden_dim=32", "model.head_dim=8",
         "model.k_map_map=8", "model.k_map_agent=8", "model.k_agent_agent=4", "train.global_batch=2",
         "train.num_steps=2", "train.log_every=1", "train.eval_every=2", "train.checkpoint_every=1",
