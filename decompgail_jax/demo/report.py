@@ -23,6 +23,17 @@ def _mean_std(evals: Sequence[dict], f) -> tuple[float, float]:
   return float(v.mean()), float(v.std())
 
 
+# With one seed and a few scenes, meta-metric gaps below this are not told apart from noise.
+MIN_GAP = 0.005
+
+
+def verdict(gap: float, spread: float = 0.0) -> str:
+  """'supported' / 'NOT supported' / 'not distinguishable from noise' for a gap that the claim says is > 0."""
+  if abs(gap) <= max(2.0 * spread, MIN_GAP):
+    return f"not distinguishable from noise (gap {gap:+.4f}, threshold {max(2.0 * spread, MIN_GAP):.4f})"
+  return "supported" if gap > 0 else "NOT supported"
+
+
 def claims_paragraph(bc: dict, runs: Mapping[str, Sequence[dict]], logs: Mapping[str, Sequence[dict]],
                      seeds: Sequence[int]) -> str:
   """Plain statements of what the numbers do and do not support (differences against the seed spread)."""
@@ -31,18 +42,13 @@ def claims_paragraph(bc: dict, runs: Mapping[str, Sequence[dict]], logs: Mapping
   b = _meta(bc)
   n = len(seeds)
   spread = f"(mean over {n} seed{'s' if n > 1 else ''} {list(seeds)}" + (f", std {ds:.4f})" if n > 1 else "; one seed, so no spread estimate)")
-  if dm > b:
-    lines.append(f"- **Fine-tuning improves on BC (paper Q2/Table 2 'w/o DecompGAIL')**: supported here: DecompGAIL "
-                 f"meta-metric {dm:.4f} vs BC {b:.4f} {spread}.")
-  else:
-    lines.append(f"- **Fine-tuning improves on BC**: NOT supported here: DecompGAIL {dm:.4f} vs BC {b:.4f} {spread}.")
+  lines.append(f"- **Fine-tuning improves on BC (paper Table 2, 'w/o DecompGAIL')**: {verdict(dm - b, ds)}: "
+               f"DecompGAIL meta-metric {dm:.4f} vs BC {b:.4f} {spread}.")
   for name, evs in runs.items():
     if not name.startswith("PS-GAIL"):
       continue
     pm, ps = _mean_std(evs, _meta)
-    verdict = "supported" if dm > pm else "NOT supported"
-    noise = f"; the gap {dm - pm:+.4f} is {'larger' if abs(dm - pm) > 2 * max(ds, ps) else 'not larger'} than twice the seed std" if n > 1 else ""
-    lines.append(f"- **DecompGAIL beats {name} (paper Q1)**: {verdict}: {dm:.4f} vs {pm:.4f}{noise}.")
+    lines.append(f"- **DecompGAIL beats {name} (paper Q1)**: {verdict(dm - pm, max(ds, ps))}: {dm:.4f} vs {pm:.4f}.")
   # Stability: the discriminator's policy-score spread (Figure 3) over the second half of training.
   def late_std(recs):
     v = [r["disc/policy_score_std"] for r in recs if "disc/policy_score_std" in r]
@@ -52,13 +58,12 @@ def claims_paragraph(bc: dict, runs: Mapping[str, Sequence[dict]], logs: Mapping
     for name, recs in logs.items():
       if name.startswith("PS-GAIL"):
         p_std = late_std(recs)
-        verdict = "supported" if d_std < p_std else "NOT supported"
-        lines.append(f"- **Lower discriminator-score variance than {name} (paper Figure 3)**: {verdict}: "
+        v = "supported" if d_std < 0.8 * p_std else ("NOT supported" if d_std > 1.25 * p_std else "not distinguishable")
+        lines.append(f"- **Lower discriminator-score variance than {name} (paper Figure 3)**: {v}: "
                      f"mean policy-score std over the second half of training {d_std:.3f} vs {p_std:.3f}.")
   if "PS-GAIL (all)" in runs and "PS-GAIL (5)" in runs:
     a, k5 = _mean_std(runs["PS-GAIL (all)"], _meta)[0], _mean_std(runs["PS-GAIL (5)"], _meta)[0]
-    verdict = "supported" if k5 > a else "NOT supported"
-    lines.append(f"- **PS-GAIL degrades as the neighbourhood grows (irrelevant interaction misguidance)**: {verdict}: "
+    lines.append(f"- **PS-GAIL degrades as the neighbourhood grows (irrelevant interaction misguidance)**: {verdict(k5 - a)}: "
                  f"5 neighbours {k5:.4f} vs all {a:.4f}.")
   lines.append("- **Scale**: this is a synthetic world, a ~1M-parameter policy, minutes of CPU training and a few "
                "validation scenes; the paper's numbers come from 8 GPUs, 44 h of BC and 10 h of fine-tuning on WOMD. "

@@ -1,0 +1,42 @@
+"""The demo report: every section is written and the claims follow the numbers (not hard-coded)."""
+import json
+
+from decompgail_jax.demo import report
+
+
+def _ev(meta, coll=0.9):
+  return {"aggregate": {"metametric": meta, "collision_indication_likelihood": coll, "offroad_indication_likelihood": 0.9,
+                        "min_average_displacement_error": 1.0},
+          "buckets": {"realism_meta_metric": meta, "kinematic_metrics": 0.5, "interactive_metrics": 0.8,
+                      "map_based_metrics": 0.9, "min_ade": 1.0}}
+
+
+def _log(std):
+  return [{"step": i, "disc/policy_score_mean": 0.5, "disc/policy_score_std": std, "eval/metametric": 0.7} for i in range(4)]
+
+
+def test_report_sections_and_claims(tmp_path):
+  path = str(tmp_path / "report.md")
+  report.write_report(path, baselines={"Log replay": _ev(0.9)}, bc=_ev(0.70),
+                      runs={"DecompGAIL": [_ev(0.75), _ev(0.76)], "PS-GAIL (all)": [_ev(0.70), _ev(0.701)],
+                            "PS-GAIL (5)": [_ev(0.72), _ev(0.72)]},
+                      logs={"DecompGAIL": _log(0.05), "PS-GAIL (all)": _log(0.2), "PS-GAIL (5)": _log(0.1)},
+                      seeds=[0, 1], figures={"stability": str(tmp_path / "s.png"), "reward": str(tmp_path / "r.png"),
+                                             "realism": str(tmp_path / "e.png")},
+                      timings={"total": 12.0}, settings={"seeds": [0, 1]})
+  text = open(path).read()
+  for section in ("## Realism", "## Training stability", "## Per-agent rewards", "## Scene and interaction realism",
+                  "## What the numbers support", "## Time on this machine"):
+    assert section in text
+  # DecompGAIL 0.755 vs BC 0.70: a gap of 0.055 beyond twice the seed std (0.005) -> supported.
+  assert "Fine-tuning improves on BC (paper Table 2, 'w/o DecompGAIL')**: supported" in text
+  assert "0.7550 ± 0.0050" in text
+  # PS-GAIL (5) 0.72 vs (all) 0.7005: gap 0.0195 > 0.005 -> supported; variance 0.05 vs 0.2 -> supported.
+  assert "neighbourhood grows (irrelevant interaction misguidance)**: supported" in text
+  assert "Lower discriminator-score variance than PS-GAIL (all) (paper Figure 3)**: supported" in text
+
+
+def test_small_gaps_are_called_noise():
+  assert report.verdict(0.001).startswith("not distinguishable")
+  assert report.verdict(-0.02) == "NOT supported"
+  assert report.verdict(0.02, spread=0.02).startswith("not distinguishable")
