@@ -28,14 +28,13 @@ import dataclasses
 import flax
 import flax.linen as nn
 import flax.struct
-import flax.traverse_util
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from decompgail_jax.models.agent_decoder import AgentInputs
 from decompgail_jax.models.graph import nearest, rel_pose
-from decompgail_jax.models.layers import FourierEmbedding, GraphAttention, MLPEmbedding, MLPLayer, emb_init
+from decompgail_jax.models.layers import FourierEmbedding, GraphAttention, MLPEmbedding, MLPLayer, emb_init, numpy_init
 from decompgail_jax.models.map_encoder import MapFeatures
 
 KINDS = ("decomposed", "ps_gail")
@@ -281,22 +280,6 @@ def make_discriminator(cfg: DiscConfig) -> nn.Module:
   return DecomposedDiscriminator(cfg) if cfg.kind == "decomposed" else PSGailDiscriminator(cfg)
 
 
-def _leaf_init(path: tuple[str, ...], shape, rng: np.random.Generator) -> np.ndarray:
-  """Reference init by parameter role: Xavier-uniform kernels, N(0, 0.02^2) embeddings and Fourier
-  frequencies, unit LayerNorm scales, zero biases (as the policy's `fast_init`)."""
-  name = path[-1]
-  if name in ("bias", "b1", "b2", "ln_bias"):
-    return np.zeros(shape, np.float32)
-  if name in ("scale", "ln_scale"):
-    return np.ones(shape, np.float32)
-  if name in ("embedding", "freqs"):
-    return rng.normal(0.0, 0.02, shape).astype(np.float32)
-  if name in ("kernel", "w1", "w2"):
-    lim = np.sqrt(6.0 / (shape[-2] + shape[-1]))
-    return rng.uniform(-lim, lim, shape).astype(np.float32)
-  raise ValueError(f"no init rule for discriminator parameter {'/'.join(path)}")
-
-
 def param_shapes(disc: nn.Module, map_feats: MapFeatures, inp: AgentInputs) -> dict:
   """The parameter tree's shapes (`jax.eval_shape` of `init`, nothing computed)."""
   return jax.eval_shape(lambda k: disc.init(k, map_feats, inp)["params"], jax.random.key(0))
@@ -305,7 +288,4 @@ def param_shapes(disc: nn.Module, map_feats: MapFeatures, inp: AgentInputs) -> d
 def init_params(disc: nn.Module, seed: int, map_feats: MapFeatures, inp: AgentInputs) -> dict:
   """Parameters with `init`'s structure and the reference distributions, drawn with numpy from
   `seed` (deterministic; ready in about a second, where a jitted `init` compiles for tens)."""
-  flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(param_shapes(disc, map_feats, inp)))
-  rng = np.random.default_rng(seed)
-  return flax.traverse_util.unflatten_dict({k: jnp.asarray(_leaf_init(k, v.shape, rng))
-                                            for k, v in sorted(flat.items())})
+  return numpy_init(param_shapes(disc, map_feats, inp), seed)

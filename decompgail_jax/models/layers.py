@@ -132,3 +132,33 @@ class GraphAttention(nn.Module):
     h = dense(4 * self.hidden, name="ff1")(layer_norm("ln_ff_pre")(x))
     h = nn.Dropout(self.dropout)(nn.relu(h), deterministic=deterministic)
     return x + layer_norm("ln_ff_post")(dense(self.hidden, name="ff2")(h))
+
+
+def reference_init(path: tuple[str, ...], shape, rng) -> "np.ndarray":
+  """The reference init of one parameter by its role (smart_catk.md 6.1): Xavier-uniform kernels,
+  N(0, 0.02^2) embeddings and Fourier frequencies, unit LayerNorm scales, zero biases."""
+  import numpy as np
+  name = path[-1]
+  if name in ("bias", "b1", "b2", "ln_bias"):
+    return np.zeros(shape, np.float32)
+  if name in ("scale", "ln_scale"):
+    return np.ones(shape, np.float32)
+  if name in ("embedding", "freqs"):
+    return rng.normal(0.0, 0.02, shape).astype(np.float32)
+  if name in ("kernel", "w1", "w2"):
+    lim = np.sqrt(6.0 / (shape[-2] + shape[-1]))
+    return rng.uniform(-lim, lim, shape).astype(np.float32)
+  raise ValueError(f"no init rule for parameter {'/'.join(path)}")
+
+
+def numpy_init(shapes, seed: int) -> dict:
+  """A parameter tree with the structure of `shapes` (e.g. `jax.eval_shape(module.init, ...)`), drawn
+  with numpy from `seed` by `reference_init`: deterministic, and ready in about a second on CPU where
+  a jitted `init` compiles random-number kernels for tens of seconds."""
+  import flax
+  import flax.traverse_util
+  import numpy as np
+  flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(shapes))
+  rng = np.random.default_rng(seed)
+  return flax.traverse_util.unflatten_dict({k: jnp.asarray(reference_init(k, v.shape, rng))
+                                            for k, v in sorted(flat.items())})

@@ -11,15 +11,13 @@ Dropout / hist-drop run when `deterministic=False` and need `rngs={'dropout': ke
 """
 from __future__ import annotations
 
-import flax
 import flax.linen as nn
-import flax.traverse_util
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from decompgail_jax.models.agent_decoder import (AgentDecoder, AgentInputs, AgentStepInputs, DecoderCache,
                                                  DecoderOutput, cache_from_output, init_cache)
+from decompgail_jax.models.layers import numpy_init
 from decompgail_jax.models.map_encoder import MapEncoder, MapFeatures
 from decompgail_jax.models.presets import ModelConfig
 from decompgail_jax.tokens.agent import AgentTokens, VocabTable, token_box_features
@@ -69,23 +67,6 @@ def step_inputs(table: VocabTable, agent_type, idx, pos, heading, valid) -> Agen
   return AgentStepInputs(pos=pos, heading=heading, valid=valid, token_box=token_box_features(table, agent_type, idx))
 
 
-def _leaf_init(path: tuple[str, ...], shape, rng: np.random.Generator) -> np.ndarray:
-  """The reference init by parameter role (layers.py): Xavier-uniform kernels, N(0, 0.02^2)
-  embeddings and Fourier frequencies, unit LN scales, zero biases."""
-  name = path[-1]
-  if name in ("bias", "b1", "b2", "ln_bias"):
-    return np.zeros(shape, np.float32)
-  if name in ("scale", "ln_scale"):
-    return np.ones(shape, np.float32)
-  if name in ("embedding", "freqs"):
-    return rng.normal(0.0, 0.02, shape).astype(np.float32)
-  if name in ("kernel", "w1", "w2"):
-    fan_in, fan_out = shape[-2], shape[-1]
-    lim = np.sqrt(6.0 / (fan_in + fan_out))
-    return rng.uniform(-lim, lim, shape).astype(np.float32)
-  raise ValueError(f"no init rule for parameter {'/'.join(path)}")
-
-
 def fast_init(model: SmartPolicy, seed: int, map_tokens: MapTokens, agents: AgentInputs) -> dict:
   """Parameters with `model.init`'s structure and distributions, drawn with numpy from `seed`.
 
@@ -93,8 +74,4 @@ def fast_init(model: SmartPolicy, seed: int, map_tokens: MapTokens, agents: Agen
   only traces shapes (`jax.eval_shape`) and is ready in about a second. Not bitwise equal to
   `model.init` (different generator); deterministic given the seed.
   """
-  shapes = jax.eval_shape(model.init, jax.random.key(0), map_tokens, agents)
-  rng = np.random.default_rng(seed)
-  flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(shapes))
-  out = {k: jnp.asarray(_leaf_init(k, v.shape, rng)) for k, v in sorted(flat.items())}
-  return flax.traverse_util.unflatten_dict(out)
+  return numpy_init(jax.eval_shape(model.init, jax.random.key(0), map_tokens, agents), seed)
