@@ -6,5 +6,5 @@ violations, pruned exact segment searches), `estimators` (histogram / Bernoulli 
 `wosac` (per-scene metrics, aggregation, buckets), `io` (rollout files and WOSAC submissions),
 `scenes` / `scene_builder` (metric-ready scenes from parsed scenarios), `evaluate` (`evaluate_rollouts`,
 the batched host driver).
-Semantics follow /work/shared/notes/wosac.md (waymo-open-dataset 1.6.7), quirks included.
+Semantics follow the WOSAC notes (shared/notes/wosac.md) (waymo-open-dataset 1.6.7), quirks included.
 """
