@@ -10,7 +10,6 @@ CACHE_ROOT holds `training/` and `validation/` caches from bin/preprocess with c
 The global batch stays 80 on any hardware: on fewer devices raise train.grad_accum_steps
 (e.g. 1 GPU: train.grad_accum_steps=8 -> 10 scenes per micro step).
 """
-import importlib.util
 import os
 
 import ml_collections
@@ -18,20 +17,14 @@ import ml_collections
 from decompgail_jax.models.presets import model_config
 from decompgail_jax.tokens.config import tokens_config
 from decompgail_jax.train.bc import default_train_config
+from decompgail_jax.data.config import womd_data_config
 
-
-def _womd_data():
-  path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data_womd.py")
-  spec = importlib.util.spec_from_file_location("_data_womd", path)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod.get_config()
 
 
 def get_config(arg=None):
   root = arg or "cache"
   c = ml_collections.ConfigDict()
-  c.data = _womd_data()
+  c.data = womd_data_config()
   c.tokens = tokens_config()
   c.model = model_config("tiny")
   c.model.vocab_size = c.tokens.vocab_size

@@ -14,19 +14,8 @@ The maxima are sized for WOMD (smart_catk.md 2.4 estimates 930-2920 map tokens p
 ~1840); a scenario that overflows a metric maximum is skipped and named in manifest.json, and
 the summary of `bin/preprocess` prints the largest counts seen so they can be raised.
 """
-import os
-
-from decompgail_jax.data.config import default_data_config
+from decompgail_jax.data.config import womd_data_config
 
 
 def get_config(arg=None):
-  c = default_data_config()
-  c.max_agents = 128
-  c.max_map_tokens = 4096
-  c.max_edge_points = 32768
-  c.max_lane_points = 32768
-  c.max_signal_lanes = 64
-  root = arg or "/data/womd/uncompressed/scenario"
-  for split in ("training", "validation", "testing"):
-    c.inputs[split] = os.path.join(root, split)
-  return c
+  return womd_data_config(arg)

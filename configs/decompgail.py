@@ -12,22 +12,14 @@ sized for a CPU); `:CACHE_ROOT,womd` gives the paper's real-WOMD settings (SMART
 (gail.gradient_penalty=...); `unfreeze_map` (appendix D). Variants combine: `:ROOT,womd,no_scene`.
 config.model / tokens / data must match the BC run's (they default to configs/bc_nano.py's).
 """
-import importlib.util
-import os
 
 from decompgail_jax.train.gail_config import gail_config
+from decompgail_jax.data.config import womd_data_config
 
-
-def _womd_data():
-  path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data_womd.py")
-  spec = importlib.util.spec_from_file_location("_data_womd", path)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod.get_config()
 
 
 def get_config(arg=None):
   c = gail_config(arg, "decomposed")
   if "womd" in (arg or "").split(","):
-    c.data = _womd_data()  # as configs/bc_tiny_womd.py, so its checkpoint restores
+    c.data = womd_data_config()  # as configs/bc_tiny_womd.py, so its checkpoint restores
   return c

@@ -19,6 +19,14 @@ def make_parser(prog: str, description: str) -> argparse.ArgumentParser:
   return p
 
 
+def setup_logging() -> None:
+  """INFO messages of the library on stderr; the chatty absl / jax / orbax loggers at WARNING."""
+  import logging
+  logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+  for noisy in ("absl", "jax", "orbax"):
+    logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
 def run(main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] | None = None) -> None:
   """Runs `main(argv)`; user errors become `prog: error: <one line>` on stderr and exit code 2."""
   argv = list(sys.argv[1:] if argv is None else argv)

@@ -9,11 +9,10 @@ SIGTERM / SIGINT save a checkpoint and exit with 128 + signal.
 """
 from __future__ import annotations
 
-import logging
 import sys
 from typing import Sequence
 
-from decompgail_jax.cli.common import make_parser, run
+from decompgail_jax.cli.common import make_parser, run, setup_logging
 
 
 def main(argv: Sequence[str] | None) -> int:
@@ -23,9 +22,7 @@ def main(argv: Sequence[str] | None) -> int:
   p.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, tb/)")
   p.add_argument("overrides", nargs="*", help="config overrides key=value")
   args = p.parse_args(argv)
-  logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
-  for noisy in ("absl", "jax", "orbax"):
-    logging.getLogger(noisy).setLevel(logging.WARNING)
+  setup_logging()
 
   from decompgail_jax.train import mesh as mesh_lib
   mesh_lib.maybe_initialize_distributed()

@@ -39,3 +39,19 @@ def default_data_config() -> ml_collections.ConfigDict:
   c.loader.device_prefetch = 2
   c.loader.worker_count = 0
   return c
+
+
+def womd_data_config(root: str | None = None) -> ml_collections.ConfigDict:
+  """Data settings for a real WOMD download (configs/data_womd.py): WOMD-sized maxima and the
+  `ROOT/{training,validation,testing}` inputs of the download's `scenario/` folder."""
+  import os
+  c = default_data_config()
+  c.max_agents = 128
+  c.max_map_tokens = 4096
+  c.max_edge_points = 32768
+  c.max_lane_points = 32768
+  c.max_signal_lanes = 64
+  root = root or "/data/womd/uncompressed/scenario"
+  for split in ("training", "validation", "testing"):
+    c.inputs[split] = os.path.join(root, split)
+  return c
