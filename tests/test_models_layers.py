@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from decompgail_jax.models.graph import nearest, rel_pose
-from decompgail_jax.models.layers import GraphAttention, masked_softmax
+from decompgail_jax.models.layers import GraphAttention, gather_standardized, masked_softmax, standardize
 
 
 def test_masked_softmax():
@@ -30,6 +30,10 @@ def test_nearest_and_rel_pose_golden():
   np.testing.assert_allclose(r, [np.sqrt(2), -np.pi / 4, np.pi / 2], atol=1e-6)
 
 
+def _attend(layer, p, x, src, nbr, r, mask, **kw):
+  return layer.apply(p, x, gather_standardized(src, nbr), standardize(r), mask, **kw)
+
+
 def test_graph_attention_masking_and_dropout():
   layer = GraphAttention(16, 2, 4, dropout=0.5)
   rng = np.random.default_rng(0)
@@ -37,15 +41,54 @@ def test_graph_attention_masking_and_dropout():
   nbr = jnp.array([[1, 2], [0, 2], [0, 1]])
   r = jnp.asarray(rng.normal(size=(3, 2, 16)), jnp.float32)
   mask = jnp.array([[True, True], [True, False], [False, False]])
-  p = layer.init(jax.random.key(0), x, x, nbr, r, mask)
-  out = layer.apply(p, x, x, nbr, r, mask)
+  p = layer.init(jax.random.key(0), x, gather_standardized(x, nbr), standardize(r), mask)
+  out = _attend(layer, p, x, x, nbr, r, mask)
   # a masked source changes nothing; with no sources, node 2 does not depend on the others at all
   x2 = x.at[2].set(x[2] + 0.0).at[0].set(x[0] * 3.0)
-  out2 = layer.apply(p, x2, x2, nbr, r.at[1, 1].set(99.0), mask)
+  out2 = _attend(layer, p, x2, x2, nbr, r.at[1, 1].set(99.0), mask)
   np.testing.assert_array_equal(np.asarray(out2[2]), np.asarray(out[2]))
-  np.testing.assert_array_equal(np.asarray(layer.apply(p, x, x, nbr, r.at[1, 1].set(99.0), mask)[1]),
+  np.testing.assert_array_equal(np.asarray(_attend(layer, p, x, x, nbr, r.at[1, 1].set(99.0), mask)[1]),
                                 np.asarray(out[1]))
-  d1 = layer.apply(p, x, x, nbr, r, mask, deterministic=False, rngs={"dropout": jax.random.key(1)})
-  d1b = layer.apply(p, x, x, nbr, r, mask, deterministic=False, rngs={"dropout": jax.random.key(1)})
+  d1 = _attend(layer, p, x, x, nbr, r, mask, deterministic=False, rngs={"dropout": jax.random.key(1)})
+  d1b = _attend(layer, p, x, x, nbr, r, mask, deterministic=False, rngs={"dropout": jax.random.key(1)})
   np.testing.assert_array_equal(np.asarray(d1), np.asarray(d1b))
   assert not np.allclose(np.asarray(d1), np.asarray(out))
+
+
+def _reference_attention(p, x, src, nbr, r, mask, bipartite, nh, d):
+  """The layer written the direct way in numpy (float64): per-edge keys and values, then softmax."""
+  P = {k: {n: np.asarray(v, np.float64) for n, v in sub.items()} for k, sub in p["params"].items()}
+  ln = lambda z, n: (z - z.mean(-1, keepdims=True)) / np.sqrt(z.var(-1, keepdims=True) + 1e-5) * P[n]["scale"] + P[n]["bias"]
+  lin = lambda z, n: z @ P[n]["kernel"] + P[n].get("bias", 0.0)
+  x, src, r = (np.asarray(a, np.float64) for a in (x, src, r))
+  xd, xs, rr = ln(x, "ln_dst"), ln(src, "ln_src" if bipartite else "ln_dst"), ln(r, "ln_r")
+  q = lin(xd, "q").reshape(-1, nh, d)
+  k = (lin(xs, "k")[nbr] + lin(rr, "k_r")).reshape(nbr.shape + (nh, d))
+  v = (lin(xs, "v")[nbr] + lin(rr, "v_r")).reshape(nbr.shape + (nh, d))
+  s = np.einsum("nhd,nkhd->nkh", q, k) / np.sqrt(d)
+  s = np.where(mask[..., None], s, -np.inf)
+  e = np.where(mask[..., None], np.exp(s - s.max(1, keepdims=True, initial=-1e30)), 0.0)
+  a = e / np.maximum(e.sum(1, keepdims=True), 1e-300)
+  agg = np.einsum("nkh,nkhd->nhd", a, v).reshape(len(x), nh * d)
+  gate = 1 / (1 + np.exp(-lin(np.concatenate([agg, xd], -1), "gate")))
+  y = x + ln(lin(agg + gate * (lin(xd, "self") - agg), "out"), "ln_post")
+  return y + ln(lin(np.maximum(lin(ln(y, "ln_ff_pre"), "ff1"), 0.0), "ff2"), "ln_ff_post")
+
+
+def test_graph_attention_equals_direct_keys_and_values():
+  # The layer never forms per-edge keys / values (LN and projections re-associated); it must equal
+  # the direct formula, with non-trivial LayerNorm affine parameters and biases, to float32 rounding.
+  rng = np.random.default_rng(3)
+  for bipartite in (False, True):
+    layer = GraphAttention(16, 4, 4, dropout=0.0, bipartite=bipartite)
+    x = jnp.asarray(rng.normal(size=(5, 16)), jnp.float32)
+    src = jnp.asarray(rng.normal(size=(7, 16)) * 3 + 1, jnp.float32) if bipartite else x
+    nbr = jnp.asarray(rng.integers(0, src.shape[0], (5, 3)), jnp.int32)
+    r = jnp.asarray(rng.normal(size=(5, 3, 16)) * 2, jnp.float32)
+    mask = jnp.array([[True, True, True], [True, False, True], [False, False, False], [False, True, False],
+                      [True, True, False]])
+    p = layer.init(jax.random.key(0), x, gather_standardized(src, nbr), standardize(r), mask)
+    p = jax.tree.map(lambda a: a + jnp.asarray(rng.normal(size=a.shape) * 0.3, jnp.float32), p)
+    got = np.asarray(_attend(layer, p, x, src, nbr, r, mask))
+    want = _reference_attention(p, x, src, np.asarray(nbr), r, np.asarray(mask), bipartite, 4, 4)
+    np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-4)

@@ -8,6 +8,9 @@ jitted, donated BC step over all local devices, and times `--steps` steps after 
 Prints one line per (preset, agents): scenes/s, tokens/s (agent x token-step inputs), compile
 seconds and peak memory (device `peak_bytes_in_use` where the backend reports it, else the
 process's max RSS).
+Peer reference (issue 5): CAT-K's PyTorch SMART-tiny needs 6.27 s per training step (forward,
+backward, AdamW) on one real 50-agent scene with 2121 map tokens on the same 2 cores; the last line
+is `speedup_vs_catk=<float>` for the tiny preset at the agent count closest to 50 (one scene per step).
 """
 from __future__ import annotations
 
@@ -25,6 +28,9 @@ from decompgail_jax.models.presets import model_config
 from decompgail_jax.tokens.config import tokens_config
 from decompgail_jax.train import bc, mesh as mesh_lib, optim, smart_task, state as state_lib
 from decompgail_jax.train.task import DataSpec
+
+CATK_TINY_STEP_S = 6.27  # CAT-K SMART-tiny, one 50-agent scene with 2121 map tokens, 2 cores
+CATK_AGENTS = 50
 
 
 def _peak_bytes() -> tuple[int, str]:
@@ -82,12 +88,21 @@ def main(argv=None) -> int:
   p.add_argument("--vocab-size", type=int, default=2048)
   args = p.parse_args(argv)
   print(f"# {mesh_lib.describe()}; map tokens {args.map_tokens}; vocab {args.vocab_size}")
+  rows = []
   for preset in args.presets.split(","):
     for a in (int(x) for x in args.agents.split(",")):
       r = bench(preset, a, args.map_tokens, args.batch, args.steps, args.vocab_size)
+      rows.append(r)
       print(f"{r['preset']:5s} params={r['params']} agents={a:4d} scenes={r['scenes']} step={r['step_s']:.3f}s "
             f"scenes/s={r['scenes_per_s']:.2f} tokens/s={r['tokens_per_s']:.0f} compile={r['compile_s']:.1f}s "
             f"peak={r['peak_gb']:.2f}GiB({r['peak_kind']}) loss={r['loss']:.3f}", flush=True)
+  tiny = [r for r in rows if r["preset"] == "tiny" and r["scenes"] == 1]
+  if tiny:
+    r = min(tiny, key=lambda r: (abs(r["agents"] - CATK_AGENTS), r["agents"]))
+    print(f"tiny at {r['agents']} agents: {r['step_s']:.2f} s per step vs CAT-K {CATK_TINY_STEP_S} s at {CATK_AGENTS} agents")
+    print(f"speedup_vs_catk={CATK_TINY_STEP_S / r['step_s']:.2f}")
+  else:
+    print("speedup_vs_catk=nan (needs the tiny preset and one scene per step)")
   return 0
 
 

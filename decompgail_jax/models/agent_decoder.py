@@ -18,7 +18,8 @@ import jax
 import jax.numpy as jnp
 
 from decompgail_jax.models.graph import nearest, rel_pose
-from decompgail_jax.models.layers import FourierEmbedding, GraphAttention, MLPEmbedding, MLPLayer, emb_init
+from decompgail_jax.models.layers import (FourierEmbedding, GraphAttention, MLPEmbedding, MLPLayer, emb_init,
+                                          gather_standardized, standardize)
 from decompgail_jax.models.map_encoder import MapFeatures
 from decompgail_jax.models.presets import ModelConfig
 
@@ -176,30 +177,30 @@ class AgentDecoder(nn.Module):
     t_mask = keep[:, :, None] & keep[:, src_c] & (src_t >= 0)[None]
     t_rel = rel_pose(pos[:, src_c], head[:, src_c], pos[:, :, None], head[:, :, None])
     t_rel = jnp.concatenate([t_rel, jnp.broadcast_to(-tau.astype(jnp.float32)[:, None], (A, T, W, 1))], -1)
-    t_nbr = jnp.arange(A)[:, None, None] * T + src_c[None]
-    r_t = self.r_t_emb(t_rel)
+    r_t = standardize(self.r_t_emb(t_rel))
 
     # map -> agent, per step (memory O(A M) per step, O(A T K) kept)
     m_idx, m_mask = jax.lax.map(lambda a: self._map_edges(map_feats, a[0], a[1]),
                                 (pos.transpose(1, 0, 2), valid.T))
     m_idx, m_mask = m_idx.transpose(1, 0, 2), m_mask.transpose(1, 0, 2)
     m_rel = rel_pose(map_feats.pos[m_idx], map_feats.theta[m_idx], pos[:, :, None], head[:, :, None])
-    r_m = self.r_map_emb(m_rel)
+    r_m = standardize(self.r_map_emb(m_rel))
+    m_src = gather_standardized(map_feats.feat, m_idx)  # static sources: one gather for all layers
 
     # agent <-> agent, per step
     a_idx, a_mask = jax.vmap(self._a2a_edges, in_axes=(1, 1), out_axes=1)(pos, valid)  # [A, T, Ka]
     steps = jnp.arange(T)[None, :, None]
     a_rel = rel_pose(pos[a_idx, steps], head[a_idx, steps], pos[:, :, None], head[:, :, None])
     a_nbr = a_idx * T + steps
-    r_a = self.r_a2a_emb(a_rel)
+    r_a = standardize(self.r_a2a_emb(a_rel))
 
     temps, maps, agents = [], [], []
     for l in range(c.num_agent_layers):
-      x = self.t_attn[l](x, x.reshape(A * T, H), t_nbr, r_t, t_mask, deterministic)
+      x = self.t_attn[l](x, standardize(x)[:, src_c], r_t, t_mask, deterministic)
       temps.append(x)
-      x = self.m_attn[l](x, map_feats.feat, m_idx, r_m, m_mask, deterministic)
+      x = self.m_attn[l](x, m_src, r_m, m_mask, deterministic)
       maps.append(x)
-      x = self.a_attn[l](x, x.reshape(A * T, H), a_nbr, r_a, a_mask, deterministic)
+      x = self.a_attn[l](x, gather_standardized(x.reshape(A * T, H), a_nbr), r_a, a_mask, deterministic)
       agents.append(x)
     logits, value = self._heads(x)
     graph = AgentGraph(a2a_idx=a_idx, a2a_mask=a_mask, a2a_rel=a_rel, map_idx=m_idx, map_mask=m_mask)
@@ -222,23 +223,24 @@ class AgentDecoder(nn.Module):
     t_mask = keep_new[:, None] & keep_src
     t_rel = rel_pose(cache.pos, cache.heading, pos[:, None], head[:, None])
     t_rel = jnp.concatenate([t_rel, jnp.broadcast_to(-tau.astype(jnp.float32)[None, :, None], (A, W, 1))], -1)
-    t_nbr = jnp.arange(A)[:, None] * W + jnp.arange(W)[None]
-    r_t = self.r_t_emb(t_rel)
+    r_t = standardize(self.r_t_emb(t_rel))
 
     m_idx, m_mask = self._map_edges(map_feats, pos, valid)
-    r_m = self.r_map_emb(rel_pose(map_feats.pos[m_idx], map_feats.theta[m_idx], pos[:, None], head[:, None]))
+    r_m = standardize(self.r_map_emb(rel_pose(map_feats.pos[m_idx], map_feats.theta[m_idx], pos[:, None],
+                                              head[:, None])))
+    m_src = gather_standardized(map_feats.feat, m_idx)
     a_idx, a_mask = self._a2a_edges(pos, valid)
     a_rel = rel_pose(pos[a_idx], head[a_idx], pos[:, None], head[:, None])
-    r_a = self.r_a2a_emb(a_rel)
+    r_a = standardize(self.r_a2a_emb(a_rel))
 
     inputs, temps, maps, agents = [], [], [], []
     for l in range(L):
       inputs.append(x)
-      x = self.t_attn[l](x, cache.feats[l].reshape(A * W, H), t_nbr, r_t, t_mask, deterministic)
+      x = self.t_attn[l](x, standardize(cache.feats[l]), r_t, t_mask, deterministic)
       temps.append(x)
-      x = self.m_attn[l](x, map_feats.feat, m_idx, r_m, m_mask, deterministic)
+      x = self.m_attn[l](x, m_src, r_m, m_mask, deterministic)
       maps.append(x)
-      x = self.a_attn[l](x, x, a_idx, r_a, a_mask, deterministic)
+      x = self.a_attn[l](x, gather_standardized(x, a_idx), r_a, a_mask, deterministic)
       agents.append(x)
     logits, value = self._heads(x)
     push = lambda old, v: jnp.concatenate([v[:, None], old[:, :-1]], 1)

@@ -34,7 +34,8 @@ import numpy as np
 
 from decompgail_jax.models.agent_decoder import AgentInputs
 from decompgail_jax.models.graph import nearest, rel_pose
-from decompgail_jax.models.layers import FourierEmbedding, GraphAttention, MLPEmbedding, MLPLayer, emb_init, numpy_init
+from decompgail_jax.models.layers import (FourierEmbedding, GraphAttention, MLPEmbedding, MLPLayer, emb_init,
+                                          gather_standardized, numpy_init, standardize)
 from decompgail_jax.models.map_encoder import MapFeatures
 
 KINDS = ("decomposed", "ps_gail")
@@ -214,14 +215,15 @@ class DecomposedDiscriminator(nn.Module):
     pos, head, valid = inp.pos.astype(jnp.float32), inp.heading.astype(jnp.float32), inp.valid
     emb = x
     t_nbr, t_rel, t_mask = _temporal_edges(pos, head, valid, c.time_window)
-    r_t = self.r_t_emb(t_rel)
+    r_t = standardize(self.r_t_emb(t_rel))
     for layer in self.t_attn:
-      x = layer(x, x.reshape(A * T, H), t_nbr, r_t, t_mask, True)
+      x = layer(x, gather_standardized(x.reshape(A * T, H), t_nbr), r_t, t_mask, True)
     temp = x
     m_idx, m_rel, m_mask = _map_edges(map_feats, pos, head, valid, c.k_map_agent, c.pl2a_radius)
-    r_m = self.r_m_emb(m_rel)
+    r_m = standardize(self.r_m_emb(m_rel))
+    m_src = gather_standardized(map_feats.feat, m_idx)
     for layer in self.m_attn:
-      x = layer(x, map_feats.feat, m_idx, r_m, m_mask, True)
+      x = layer(x, m_src, r_m, m_mask, True)
     scene = self.scene_head(x)[..., 0]
     pairs = pair_graph(pos, head, valid, c.k_neighbours, c.a2a_radius)
     steps = jnp.arange(T)[None, :, None]
@@ -260,16 +262,17 @@ class PSGailDiscriminator(nn.Module):
     pos, head, valid = inp.pos.astype(jnp.float32), inp.heading.astype(jnp.float32), inp.valid
     emb = x
     t_nbr, t_rel, t_mask = _temporal_edges(pos, head, valid, c.time_window)
-    r_t = self.r_t_emb(t_rel)
+    r_t = standardize(self.r_t_emb(t_rel))
     m_idx, m_rel, m_mask = _map_edges(map_feats, pos, head, valid, c.k_map_agent, c.pl2a_radius)
-    r_m = self.r_m_emb(m_rel)
+    r_m = standardize(self.r_m_emb(m_rel))
+    m_src = gather_standardized(map_feats.feat, m_idx)
     pairs = pair_graph(pos, head, valid, c.k_neighbours, c.a2a_radius)
     a_nbr = pairs.idx * T + jnp.arange(T)[None, :, None]
-    r_a = self.r_a_emb(pairs.rel)
+    r_a = standardize(self.r_a_emb(pairs.rel))
     for l in range(c.num_blocks):
-      x = self.t_attn[l](x, x.reshape(A * T, H), t_nbr, r_t, t_mask, True)
-      x = self.m_attn[l](x, map_feats.feat, m_idx, r_m, m_mask, True)
-      x = self.a_attn[l](x, x.reshape(A * T, H), a_nbr, r_a, pairs.mask, True)
+      x = self.t_attn[l](x, gather_standardized(x.reshape(A * T, H), t_nbr), r_t, t_mask, True)
+      x = self.m_attn[l](x, m_src, r_m, m_mask, True)
+      x = self.a_attn[l](x, gather_standardized(x.reshape(A * T, H), a_nbr), r_a, pairs.mask, True)
     return DiscOutput(scene_logit=self.head(x)[..., 0], inter_logit=None, pairs=pairs, embedding=emb)
 
   def __call__(self, map_feats: MapFeatures, inp: AgentInputs) -> DiscOutput:

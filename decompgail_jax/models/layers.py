@@ -58,6 +58,42 @@ class MLPEmbedding(nn.Module):
     return dense(self.out)(x)
 
 
+def standardize(x):
+  """LayerNorm without its affine part over the last axis: (x - mean) / sqrt(var + eps)."""
+  mu = x.mean(-1, keepdims=True)
+  var = ((x - mu) ** 2).mean(-1, keepdims=True)
+  return (x - mu) * jax.lax.rsqrt(var + LN_EPS)
+
+
+@jax.custom_jvp
+def sincos_turns(y):
+  """(sin(2 pi y), cos(2 pi y)) for f32 y, by reduction to a quarter turn and Taylor polynomials.
+
+  XLA's CPU sin / cos are scalar loops and dominate the Fourier edge embeddings (~13 ns per value);
+  this is plain fused arithmetic (about 4x faster) and, working in turns, more accurate in float32
+  than sin(2 pi y) (|error| < 1e-7 against float64, where float32 2 pi y alone loses 6e-6 at |y| ~ 10).
+  """
+  y = y - jnp.round(y)  # [-1/2, 1/2] turn
+  z = 4.0 * y
+  q = jnp.round(z)  # quadrant -2 .. 2
+  r = (z - q) * (math.pi / 2)  # [-pi/4, pi/4]
+  r2 = r * r
+  s = r + r * r2 * (-1 / 6 + r2 * (1 / 120 + r2 * (-1 / 5040 + r2 * (1 / 362880))))
+  c = 1.0 + r2 * (-0.5 + r2 * (1 / 24 + r2 * (-1 / 720 + r2 * (1 / 40320 - r2 / 3628800))))
+  qi = q.astype(jnp.int32) & 3
+  sin = jnp.where(qi == 0, s, jnp.where(qi == 1, c, jnp.where(qi == 2, -s, -c)))
+  cos = jnp.where(qi == 0, c, jnp.where(qi == 1, -s, jnp.where(qi == 2, -c, s)))
+  return sin, cos
+
+
+@sincos_turns.defjvp
+def _sincos_turns_jvp(primals, tangents):
+  (y,), (dy,) = primals, tangents
+  sin, cos = sincos_turns(y)
+  w = (2.0 * math.pi) * dy
+  return (sin, cos), (cos * w, -sin * w)
+
+
 class FourierEmbedding(nn.Module):
   """Fourier features of D continuous inputs (separate weights per input) plus categorical embeddings.
 
@@ -80,25 +116,63 @@ class FourierEmbedding(nn.Module):
     c1 = self.param("ln_bias", nn.initializers.zeros, (D, H))
     w2 = self.param("w2", batched_xavier, (D, H, H))
     b2 = self.param("b2", nn.initializers.zeros, (D, H))
-    ang = 2.0 * math.pi * x[..., None] * freqs  # [..., D, F]
-    phi = jnp.concatenate([jnp.cos(ang), jnp.sin(ang), x[..., None]], -1)
-    h = jnp.einsum("...di,dih->...dh", phi, w1) + b1
-    mu = h.mean(-1, keepdims=True)
-    var = ((h - mu) ** 2).mean(-1, keepdims=True)
-    h = nn.relu((h - mu) * jax.lax.rsqrt(var + LN_EPS) * g1 + c1)
-    e = jnp.einsum("...dh,dhk->...k", h, w2) + b2.sum(0)
+    # 2-D GEMMs over flattened rows, one per input (XLA's CPU batched einsum over D is slower).
+    lead = x.shape[:-1]
+    xf = x.reshape(-1, D).astype(jnp.float32)
+    sin, cos = sincos_turns(xf[..., None] * freqs)  # angle 2 pi f x: [N, D, F]
+    e = b2.sum(0)
+    for i in range(D):  # phi_i @ w1_i without materialising phi_i (a concatenation is a full extra pass)
+      h = cos[:, i] @ w1[i, :F] + sin[:, i] @ w1[i, F:2 * F] + xf[:, i:i + 1] * w1[i, 2 * F] + b1[i]
+      e = e + nn.relu(standardize(h) * g1[i] + c1[i]) @ w2[i]
+    e = e.reshape(lead + (H,))
     for c in categorical:
       e = e + c
     return dense(H)(nn.relu(layer_norm()(e)))
 
 
+def gather_standardized(src, nbr):
+  """Neighbour rows of a node table, standardized: src [N, H], nbr i32 [..., K] -> [..., K, H].
+
+  Standardizing the N rows before the gather costs O(N H) instead of O(|nbr| H); every layer that
+  attends over the same static sources (the map) can share one such gather."""
+  return standardize(src)[nbr]
+
+
+class _DenseParams(nn.Module):
+  """The parameters of `dense(features)` (kernel [in, features], bias), for layers that use them unapplied."""
+  features: int
+  use_bias: bool = True
+
+  @nn.compact
+  def __call__(self, in_dim: int):
+    kernel = self.param("kernel", xavier, (in_dim, self.features))
+    bias = self.param("bias", nn.initializers.zeros, (self.features,)) if self.use_bias else None
+    return kernel, bias
+
+
+class _LayerNormParams(nn.Module):
+  """The parameters of `layer_norm()` (scale, bias [dim])."""
+
+  @nn.compact
+  def __call__(self, dim: int):
+    return self.param("scale", nn.initializers.ones, (dim,)), self.param("bias", nn.initializers.zeros, (dim,))
+
+
 class GraphAttention(nn.Module):
   """QCNet-style gated graph attention over fixed-size neighbour sets (smart_catk.md 6.1).
 
-  Targets x_dst [..., H]; source nodes src [N, H] (a flat node table; for self-attention the same
-  nodes as the targets, flattened); neighbours nbr i32 [..., K] index rows of src; edge embeddings r [..., K, H];
-  mask bool [..., K]. Self-attention shares one pre-LN for targets and sources; bipartite uses two.
-  Keys/values are projected per source node and then gathered, so cost is O(N H + |x_dst| K H).
+  x_dst [..., H]: targets. src_hat [..., K, H]: each target's K source nodes, standardized
+  (`gather_standardized`; for self-attention the targets' own table). r_hat [..., K, H]: the edge
+  embeddings, standardized. mask bool [..., K]. Self-attention shares one pre-LN for targets and
+  sources; bipartite uses two.
+
+  The math is the reference's: q = W_q LN(x_dst), k_j = W_k LN(x_j) + W_kr LN(r_j),
+  v_j = W_v LN(x_j) + W_vr LN(r_j), softmax over neighbours, gated update, FFN. It is evaluated
+  associatively: LN(.) = g * hat + b is linear in hat, so q . k_j = (g_s W_k^T q) . x_hat_j +
+  (g_r W_kr^T q) . r_hat_j + (a term constant over j, which the softmax cancels), and
+  sum_j a_j v_j = W_v (g_s sum_j a_j x_hat_j + b_s sum_j a_j) + (the same for r) + biases.
+  Keys and values are never formed per edge: per layer each edge costs 4 x heads x H multiply-adds
+  instead of 4 x H^2, and the standardized edge tensors are shared by all layers.
   """
   hidden: int
   num_heads: int
@@ -107,25 +181,30 @@ class GraphAttention(nn.Module):
   bipartite: bool = False
 
   @nn.compact
-  def __call__(self, x_dst, src, nbr, r, mask, deterministic: bool = True):
+  def __call__(self, x_dst, src_hat, r_hat, mask, deterministic: bool = True):
     nh, d = self.num_heads, self.head_dim
     nd = nh * d
-    ln_dst = layer_norm("ln_dst")
-    ln_src = layer_norm("ln_src") if self.bipartite else ln_dst
-    xd = ln_dst(x_dst)
-    xs = ln_src(src)
-    rr = layer_norm("ln_r")(r)
-    q = dense(nd, name="q")(xd).reshape(xd.shape[:-1] + (nh, d))
-    k_node = dense(nd, use_bias=False, name="k")(xs)
-    v_node = dense(nd, name="v")(xs)
-    k = (k_node[nbr] + dense(nd, use_bias=False, name="k_r")(rr))
-    v = (v_node[nbr] + dense(nd, name="v_r")(rr))
-    k = k.reshape(k.shape[:-1] + (nh, d))
-    v = v.reshape(v.shape[:-1] + (nh, d))
-    scores = jnp.einsum("...hd,...khd->...kh", q, k) / math.sqrt(d)
+    H, R = src_hat.shape[-1], r_hat.shape[-1]
+    g_d, b_d = _LayerNormParams(name="ln_dst")(x_dst.shape[-1])
+    g_s, b_s = _LayerNormParams(name="ln_src")(H) if self.bipartite else (g_d, b_d)
+    g_r, b_r = _LayerNormParams(name="ln_r")(R)
+    w_k, _ = _DenseParams(nd, use_bias=False, name="k")(H)
+    w_v, b_v = _DenseParams(nd, name="v")(H)
+    w_kr, _ = _DenseParams(nd, use_bias=False, name="k_r")(R)
+    w_vr, b_vr = _DenseParams(nd, name="v_r")(R)
+    xd = standardize(x_dst) * g_d + b_d
+    q = dense(nd, name="q")(xd).reshape(xd.shape[:-1] + (nh, d)) / math.sqrt(d)
+    qk = jnp.einsum("...hd,ihd->...hi", q, w_k.reshape(H, nh, d)) * g_s  # [..., nh, H]
+    qr = jnp.einsum("...hd,ihd->...hi", q, w_kr.reshape(R, nh, d)) * g_r
+    scores = jnp.einsum("...ki,...hi->...kh", src_hat, qk) + jnp.einsum("...ki,...hi->...kh", r_hat, qr)
     alpha = masked_softmax(scores, mask[..., None], axis=-2)
     alpha = nn.Dropout(self.dropout)(alpha, deterministic=deterministic)
-    agg = jnp.einsum("...kh,...khd->...hd", alpha, v).reshape(xd.shape[:-1] + (nd,))
+    tot = alpha.sum(-2)[..., None]  # [..., nh, 1]: 1, or 0 for a target without neighbours
+    rho_s = jnp.einsum("...kh,...ki->...hi", alpha, src_hat) * g_s + tot * b_s
+    rho_r = jnp.einsum("...kh,...ki->...hi", alpha, r_hat) * g_r + tot * b_r
+    agg = (jnp.einsum("...hi,ihd->...hd", rho_s, w_v.reshape(H, nh, d))
+           + jnp.einsum("...hi,ihd->...hd", rho_r, w_vr.reshape(R, nh, d)) + tot * (b_v + b_vr).reshape(nh, d))
+    agg = agg.reshape(xd.shape[:-1] + (nd,))
     gate = nn.sigmoid(dense(nd, name="gate")(jnp.concatenate([agg, xd], -1)))
     upd = agg + gate * (dense(nd, name="self")(xd) - agg)
     x = x_dst + layer_norm("ln_post")(dense(self.hidden, name="out")(upd))

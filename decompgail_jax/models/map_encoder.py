@@ -9,7 +9,8 @@ import flax.struct
 import jax.numpy as jnp
 
 from decompgail_jax.models.graph import nearest, rel_pose
-from decompgail_jax.models.layers import FourierEmbedding, GraphAttention, MLPEmbedding, emb_init
+from decompgail_jax.models.layers import (FourierEmbedding, GraphAttention, MLPEmbedding, emb_init,
+                                          gather_standardized, standardize)
 from decompgail_jax.models.presets import ModelConfig
 from decompgail_jax.tokens.map import MapTokens
 
@@ -38,8 +39,8 @@ class MapEncoder(nn.Module):
     allowed = tokens.mask[None, :] & ~jnp.eye(M, dtype=bool)
     nbr, mask = nearest(tokens.pos, tokens.pos, allowed, c.k_map_map, c.pl2pl_radius)
     rel = rel_pose(tokens.pos[nbr], tokens.theta[nbr], tokens.pos[:, None], tokens.theta[:, None])
-    r = FourierEmbedding(H, 3, c.num_freq_bands, name="r_map_map")(rel)
+    r = standardize(FourierEmbedding(H, 3, c.num_freq_bands, name="r_map_map")(rel))
     for l in range(c.num_map_layers):
       x = GraphAttention(H, c.num_heads, c.head_dim, c.dropout, bipartite=False, name=f"map_attn_{l}")(
-          x, x, nbr, r, mask, deterministic)
+          x, gather_standardized(x, nbr), r, mask, deterministic)
     return MapFeatures(feat=x, pos=tokens.pos, theta=tokens.theta, mask=tokens.mask)
