@@ -3,14 +3,19 @@
   bin/demo                 # full study (about 25 min on 2 cores)
   bin/demo --quick         # a first look (about 5 min)
   bin/demo --seeds 3       # fine-tunes repeated with 3 seeds, mean and std in the report
+  bin/demo --config configs/demo.py:smoke workdir=/tmp/d data_root=/tmp/d/syn cache_root=/tmp/d/cache
+                           # the smallest sizes: every stage and report section, a few iterations each
+                           # (tests/test_demo_pipeline.py; the numbers mean nothing)
 
-`get_config()` is the full study, `get_config("quick")` the quick one; any field can be overridden
-on the command line, e.g. `bin/demo gail.iterations=40`.
+`get_config()` is the full study, `get_config("quick")` the quick one, `get_config("smoke")` the
+test one; any field can be overridden on the command line, e.g. `bin/demo gail_iterations=40`.
 """
 import ml_collections
 
 
 def get_config(arg=None):
+  if arg not in (None, "", "quick", "smoke"):
+    raise ValueError(f"unknown demo variant {arg!r} (choose from quick, smoke)")
   quick = arg == "quick"
   c = ml_collections.ConfigDict()
   c.workdir = "runs/demo"
@@ -29,13 +34,19 @@ def get_config(arg=None):
   # the SDC are kept (bin/make_synthetic --max-tracks 32), and map pieces capped nearest the SDC.
   c.max_tracks = 32
   c.data_overrides = ["data.max_agents=32", "data.max_map_tokens=512"]
+  # Overrides of the policy (config.model) for BC and every fine-tune alike, so the BC checkpoint restores.
+  c.model_overrides = []
   # Evaluation: scenes of the validation split and rollouts per scene (WOSAC: 32).
   c.eval_scenes = 4 if quick else 16
   c.num_rollouts = 32
   c.rollout_batch = 4
-  # BC pretraining of the nano preset.
+  # XLA optimisation level 0 for the demo's own rollouts (evaluation and figures): faster compiles.
+  c.fast_compile = False
+  # BC pretraining of the nano preset; bc_eval: a validation loss at the last update.
   c.bc_steps = 20 if quick else 150
   c.bc_batch = 4
+  c.bc_eval = True
+  c.bc_overrides = []  # more overrides of configs/bc_nano.py (its train section)
   # Fine-tunes: method name -> config file spec (relative to the repository root).
   c.methods = ml_collections.ConfigDict({
       "DecompGAIL": "configs/decompgail.py",
@@ -46,7 +57,35 @@ def get_config(arg=None):
   # XLA optimisation level 0 for the iteration: on CPU it halves compile time for a small runtime cost.
   c.gail_overrides = ["gail.fast_compile=True"]
   c.gail_iterations = 3 if quick else 20
-  c.gail_eval_every = 3 if quick else 5
+  c.gail_eval_every = 3 if quick else 5  # 0: no meta-metric during fine-tuning (Figure 3's right panel empty)
   c.gail_eval_scenes = 2 if quick else 4
   c.figure_scenes = 2
+  if arg == "smoke":
+    c.workdir = "runs/demo_smoke"
+    c.splits = ml_collections.ConfigDict({
+        "train": {"num_scenarios": 6, "shards": 1},
+        "val": {"num_scenarios": 2, "shards": 1},
+        "test": {"num_scenarios": 1, "shards": 1},
+    })
+    c.workers = 1
+    c.max_tracks = 12
+    c.data_overrides = ["data.max_agents=12", "data.max_map_tokens=64", "data.loader.read_threads=1",
+                        "data.loader.device_prefetch=0"]
+    c.model_overrides = ["model.num_agent_layers=1", "model.num_map_layers=1"]
+    c.eval_scenes = 2
+    c.num_rollouts = 2
+    c.rollout_batch = 2
+    c.fast_compile = True
+    c.bc_steps = 2
+    c.bc_batch = 2
+    c.bc_eval = False
+    c.bc_overrides = ["train.tensorboard=False"]
+    c.gail_batch = 2
+    c.gail_overrides = ["gail.fast_compile=True", "gail.progress=False", "gail.tensorboard=False",
+                        "rollout.num_rollouts=1", "disc.num_temporal_layers=1", "disc.num_map_layers=1",
+                        "disc.num_blocks=1"]
+    c.gail_iterations = 2
+    c.gail_eval_every = 0  # saves a rollout and a metrics compile (~40 s); Figure 3's right panel stays empty
+    c.gail_eval_scenes = 2
+    c.figure_scenes = 1
   return c

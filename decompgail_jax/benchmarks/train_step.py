@@ -6,8 +6,8 @@
 Builds dummy scenes (straight-line agents, random map pieces) of the given sizes, compiles the
 jitted, donated BC step over all local devices, and times `--steps` steps after one warm-up.
 Prints one line per (preset, agents): scenes/s, tokens/s (agent x token-step inputs), compile
-seconds and peak memory (device `peak_bytes_in_use` where the backend reports it, else the
-process's max RSS).
+seconds, peak memory (device `peak_bytes_in_use` where the backend reports it, else the
+process's max RSS) and XLA's flop count of the step with the rate achieved.
 Peer reference (issue 5): CAT-K's PyTorch SMART-tiny needs 6.27 s per training step (forward,
 backward, AdamW) on one real 50-agent scene with 2121 map tokens on the same 2 cores; the last line
 is `speedup_vs_catk=<float>` for the tiny preset at the agent count closest to 50 (one scene per step).
@@ -25,7 +25,7 @@ import numpy as np
 from decompgail_jax.data.loader import Batch, stack_scenes
 from decompgail_jax.data.scene import dummy_scene
 from decompgail_jax.models.presets import model_config
-from decompgail_jax.tokens.config import tokens_config
+from decompgail_jax.tokens.config import synthetic_tokens_config, tokens_config
 from decompgail_jax.train import bc, mesh as mesh_lib, optim, smart_task, state as state_lib
 from decompgail_jax.train.task import DataSpec
 
@@ -43,7 +43,8 @@ def _peak_bytes() -> tuple[int, str]:
 def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, vocab_size: int) -> dict:
   mesh = mesh_lib.make_mesh(jax.local_devices())
   cfg = ml_collections.ConfigDict()
-  cfg.tokens = tokens_config()
+  # The committed 2048-token vocabulary; other sizes are built from the config's synthetic snippets.
+  cfg.tokens = synthetic_tokens_config() if vocab_size == 2048 else tokens_config()
   cfg.tokens.vocab_size = vocab_size
   cfg.model = model_config(preset)
   cfg.model.vocab_size = vocab_size
@@ -63,9 +64,13 @@ def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, voc
   step = bc.make_steps(task, tx, cfg.train, mesh, abstract).train
   data = mesh_lib.shard_batch(host, mesh)
   t0 = time.perf_counter()
-  state, m = step(state, data)
-  jax.block_until_ready(m)
+  step = step.lower(state, data).compile()
   compile_s = time.perf_counter() - t0
+  cost = step.cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  gflop = float(cost.get("flops", float("nan"))) / 1e9 if cost else float("nan")
+  state, m = step(state, data)  # warm-up
+  jax.block_until_ready(m)
   t0 = time.perf_counter()
   for _ in range(steps):
     state, m = step(state, data)
@@ -75,7 +80,7 @@ def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, voc
   n_params = sum(int(np.size(x)) for x in jax.tree.leaves(state.params))
   return dict(preset=preset, params=n_params, agents=agents, map_tokens=map_tokens, scenes=len(scenes),
               step_s=dt, scenes_per_s=len(scenes) / dt, tokens_per_s=len(scenes) * agents * 18 / dt,
-              compile_s=compile_s, peak_gb=peak / 2**30, peak_kind=kind, loss=float(m["loss"]))
+              compile_s=compile_s, gflop=gflop, peak_gb=peak / 2**30, peak_kind=kind, loss=float(m["loss"]))
 
 
 def main(argv=None) -> int:
@@ -95,7 +100,8 @@ def main(argv=None) -> int:
       rows.append(r)
       print(f"{r['preset']:5s} params={r['params']} agents={a:4d} scenes={r['scenes']} step={r['step_s']:.3f}s "
             f"scenes/s={r['scenes_per_s']:.2f} tokens/s={r['tokens_per_s']:.0f} compile={r['compile_s']:.1f}s "
-            f"peak={r['peak_gb']:.2f}GiB({r['peak_kind']}) loss={r['loss']:.3f}", flush=True)
+            f"peak={r['peak_gb']:.2f}GiB({r['peak_kind']}) loss={r['loss']:.3f} gflop={r['gflop']:.0f} "
+            f"({r['gflop'] / r['step_s']:.0f} GFLOP/s)", flush=True)
   tiny = [r for r in rows if r["preset"] == "tiny" and r["scenes"] == 1]
   if tiny:
     r = min(tiny, key=lambda r: (abs(r["agents"] - CATK_AGENTS), r["agents"]))

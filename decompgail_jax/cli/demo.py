@@ -1,9 +1,10 @@
 """bin/demo: the study on the embedded synthetic world, end to end (resumable: rerun to continue).
 
   bin/demo [--quick] [--seeds N] [key=value overrides of configs/demo.py]
+  bin/demo --config configs/demo.py:smoke workdir=DIR data_root=DIR/syn cache_root=DIR/cache   # test sizes
 
 1. generate the synthetic train / val / test splits (once, into data/synthetic/), preprocess them;
-2. evaluate log replay and constant velocity (JAX WOSAC 2025 metrics, 32 rollouts);
+2. evaluate log replay and constant velocity (JAX WOSAC 2025 metrics, 32 rollouts per scene);
 3. BC-pretrain SMART-nano, evaluate it;
 4. fine-tune from the same BC checkpoint with DecompGAIL, PS-GAIL (all neighbours) and PS-GAIL
    (5 neighbours), N seeds each, evaluate each;
@@ -54,12 +55,17 @@ def main(argv) -> int:
   scenes, ids = pl.load_eval_scenes(caches["val"], int(cfg.eval_scenes))
   eval_dir = os.path.join(cfg.workdir, "eval")
 
-  def cached_eval(name, make_rollouts):
+  def cached_eval(name, make_rollouts, source=None):
+    # Reused only if it scored the same scenes, rollout count and training length (else stale).
+    key = {"scenario_ids": list(ids), "num_rollouts": int(cfg.num_rollouts), "seed": int(cfg.seed), "source": source}
     path = os.path.join(eval_dir, f"{name}.json")
     if os.path.isfile(path):
       with open(path) as f:
-        return json.load(f)
-    return pl.evaluate(scenes, ids, make_rollouts(), path)
+        res = json.load(f)
+      if res.get("demo") == key:
+        pl.log(f"{os.path.basename(path)}: reused")
+        return res
+    return pl.evaluate(scenes, ids, make_rollouts(), path, key=key)
 
   baselines = {}
   for kind, label in (("log_replay", "Log replay"), ("constant_velocity", "Constant velocity")):
@@ -67,7 +73,7 @@ def main(argv) -> int:
 
   bc_dir = timed("BC pretraining", pl.train_bc, cfg)
 
-  def policy_eval(name, params_fn):
+  def policy_eval(name, params_fn, source):
     def make():
       import jax
       from decompgail_jax.models.policy import SmartPolicy
@@ -77,38 +83,36 @@ def main(argv) -> int:
       model = SmartPolicy(ModelConfig.from_config(bc_cfg.model))
       table = agent_tok.vocab_table(load_vocabulary(bc_cfg.tokens))
       return pl.policy_rollouts(model, params_fn(), table, scenes, int(cfg.num_rollouts), int(cfg.seed) + 17,
-                                int(cfg.rollout_batch))
-    return timed("evaluate", cached_eval, name, make)
+                                int(cfg.rollout_batch), fast_compile=bool(cfg.fast_compile))
+    return timed("evaluate", cached_eval, name, make, source)
 
   def bc_params():
     from decompgail_jax.train import checkpointing
     return checkpointing.restore_params(bc_dir, "latest")
 
-  bc_eval = policy_eval("bc", bc_params)
+  bc_eval = policy_eval("bc", bc_params, {"bc_updates": int(cfg.bc_steps)})
 
   runs, logs, last_dirs = {}, {}, {}
   for name, spec in cfg.methods.items():
     runs[name] = []
     for seed in seeds:
-      wd = timed(f"fine-tune {name}", pl.train_gail, cfg, name, spec, seed, bc_dir)
+      wd, params = timed(f"fine-tune {name}", pl.train_gail, cfg, name, spec, seed, bc_dir)
       last_dirs.setdefault(name, wd)
-
-      def gail_params(wd=wd):
-        from decompgail_jax.train import gail
-        return gail.load_run(wd).policy_params
-      runs[name].append(policy_eval(f"{pl.run_slug(name)}_seed{seed}", gail_params))
+      runs[name].append(policy_eval(f"{pl.run_slug(name)}_seed{seed}", lambda p=params: p,
+                                    {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)}))
     from decompgail_jax.viz.figures import read_jsonl
     logs[name] = read_jsonl(os.path.join(last_dirs[name], "metrics.jsonl"))
 
   fig_dir = os.path.join(cfg.workdir, "figures")
   figures = {}
   from decompgail_jax.viz.figures import stability_figure
-  figures["stability"] = stability_figure(logs, os.path.join(fig_dir, "stability.png"))
+  figures["stability"] = timed("figures", stability_figure, logs, os.path.join(fig_dir, "stability.png"))
   if "DecompGAIL" in last_dirs:
     k = int(cfg.figure_scenes)
-    npz = pl.score_rollouts(last_dirs["DecompGAIL"], scenes[:k], ids[:k], int(cfg.seed),
-                            os.path.join(fig_dir, "decompgail_scores.npz"))
-    figures.update(pl.render_score_figures(npz, paths["val"], fig_dir))
+    npz = timed("figures", pl.ensure_score_rollouts, last_dirs["DecompGAIL"], scenes[:k], ids[:k], int(cfg.seed),
+                os.path.join(fig_dir, "decompgail_scores.npz"),
+                {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)}, bool(cfg.fast_compile))
+    figures.update(timed("figures", pl.render_score_figures, npz, paths["val"], fig_dir))
   timings["total"] = time.time() - t_all
   settings = {"argv": ["bin/demo"] + list(argv), "seeds": seeds, "validation scenes": len(ids),
               "rollouts per scene": int(cfg.num_rollouts), "BC updates": int(cfg.bc_steps),

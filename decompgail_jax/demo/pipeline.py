@@ -9,6 +9,7 @@
 """
 from __future__ import annotations
 
+import functools
 import glob
 import json
 import os
@@ -100,10 +101,13 @@ def baseline_rollouts(scenes, kind: str, num_rollouts: int) -> list:
   return out
 
 
-def evaluate(scenes, ids, rollouts, path: str, batch_size: int = 4) -> dict:
+def evaluate(scenes, ids, rollouts, path: str, batch_size: int = 4, key=None) -> dict:
+  """WOSAC 2025 metrics of the rollouts, written to `path` (with `key` under "demo": what was scored)."""
   from decompgail_jax.metrics.evaluate import evaluate_rollouts
   t0 = time.time()
   res = evaluate_rollouts(scenes, rollouts, "2025", scenario_ids=ids, batch_size=batch_size)
+  if key is not None:
+    res = {**res, "demo": key}
   _write_json(path, res)
   b = res["buckets"]
   log(f"{os.path.basename(path)}: metametric {b['realism_meta_metric']:.4f}, minADE {b['min_ade']:.3f} "
@@ -111,15 +115,27 @@ def evaluate(scenes, ids, rollouts, path: str, batch_size: int = 4) -> dict:
   return res
 
 
-def policy_rollouts(model, params, table, scenes, num_rollouts: int, seed: int, batch: int, rollout_cfg=None):
-  """32 closed-loop rollouts per scene of a policy; returns metrics `Rollouts` per scene and the npz dict."""
+# XLA optimisation level 0 (the demo's fast_compile): on CPU about half the compile time.
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+
+
+@functools.lru_cache(maxsize=4)
+def _rollout_fn(model, rcfg, fast_compile: bool):
+  """One jitted rollout per (model, settings): BC and every fine-tune share a single compile."""
+  from decompgail_jax.sim import rollout as sim
+  return sim.make_rollout_fn(model, rcfg, compiler_options=FAST_COMPILE if fast_compile else None)
+
+
+def policy_rollouts(model, params, table, scenes, num_rollouts: int, seed: int, batch: int, rollout_cfg=None,
+                    fast_compile: bool = False):
+  """`num_rollouts` closed-loop rollouts per scene of a policy, as metrics `Rollouts` per scene."""
   import jax
   from decompgail_jax.data.loader import stack_scenes
   from decompgail_jax.metrics.wosac import Rollouts
   from decompgail_jax.sim import rollout as sim
   from decompgail_jax.sim.config import RolloutConfig
   rcfg = rollout_cfg or RolloutConfig(num_rollouts=num_rollouts)
-  fn = sim.make_rollout_fn(model, rcfg)
+  fn = _rollout_fn(model, rcfg, bool(fast_compile))
   key = jax.random.key(seed)
   per = []
   for i in range(0, len(scenes), batch):
@@ -137,11 +153,12 @@ def policy_rollouts(model, params, table, scenes, num_rollouts: int, seed: int, 
 # -- training -----------------------------------------------------------------------------------------
 def bc_config(cfg: ml_collections.ConfigDict):
   from decompgail_jax.configlib import load_config
-  return load_config(f"configs/bc_nano.py:{cfg.cache_root}", list(cfg.data_overrides) + [
+  return load_config(f"configs/bc_nano.py:{cfg.cache_root}", list(cfg.data_overrides) + list(cfg.model_overrides) + [
       f"train.num_steps={int(cfg.bc_steps)}", f"train.global_batch={int(cfg.bc_batch)}",
-      f"train.log_every={max(1, int(cfg.bc_steps) // 20)}", f"train.eval_every={int(cfg.bc_steps)}",
+      f"train.log_every={max(1, int(cfg.bc_steps) // 20)}",
+      f"train.eval_every={int(cfg.bc_steps) if cfg.bc_eval else 0}",
       f"train.checkpoint_every={max(1, int(cfg.bc_steps) // 4)}", "train.eval_max_batches=2",
-      f"train.seed={int(cfg.seed)}"])
+      f"train.seed={int(cfg.seed)}"] + list(cfg.bc_overrides))
 
 
 def train_bc(cfg: ml_collections.ConfigDict) -> str:
@@ -151,21 +168,24 @@ def train_bc(cfg: ml_collections.ConfigDict) -> str:
   res = bc.train_and_evaluate(bc_config(cfg), workdir)
   if res.stopped_by is not None:
     raise UserError(f"{workdir}: BC was stopped by signal {res.stopped_by}; rerun bin/demo to resume")
-  log(f"BC nano: {res.update} updates, last loss {res.last_metrics.get('loss', float('nan')):.3f} "
-      f"({time.time() - t0:.0f} s) -> {workdir}")
+  loss = res.last_metrics.get("loss")
+  log(f"BC nano: {res.update} updates, " + (f"last loss {loss:.3f}" if loss is not None else "already done")
+      + f" ({time.time() - t0:.0f} s) -> {workdir}")
   return workdir
 
 
 def gail_config(cfg: ml_collections.ConfigDict, spec: str, seed: int):
   from decompgail_jax.configlib import load_config
   path, _, variant = spec.partition(":")
-  return load_config(f"{path}:{cfg.cache_root}{',' + variant if variant else ''}", list(cfg.data_overrides) + [
+  return load_config(f"{path}:{cfg.cache_root}{',' + variant if variant else ''}",
+                     list(cfg.data_overrides) + list(cfg.model_overrides) + [
       f"gail.num_iterations={int(cfg.gail_iterations)}", f"gail.eval_every={int(cfg.gail_eval_every)}",
       f"gail.global_batch={int(cfg.gail_batch)}", f"gail.eval_batch={int(cfg.gail_eval_scenes)}",
       f"gail.eval_num_scenes={int(cfg.gail_eval_scenes)}", f"gail.seed={int(seed)}"] + list(cfg.gail_overrides))
 
 
-def train_gail(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, bc_workdir: str) -> str:
+def train_gail(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, bc_workdir: str):
+  """Fine-tunes (or resumes) one method and seed; returns (workdir, the final policy params)."""
   from decompgail_jax.train import gail
   workdir = os.path.join(cfg.workdir, run_slug(name), f"seed{seed}")
   t0 = time.time()
@@ -173,7 +193,7 @@ def train_gail(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, 
   if res.stopped_by is not None:
     raise UserError(f"{workdir}: fine-tuning was stopped by signal {res.stopped_by}; rerun bin/demo to resume")
   log(f"{name} seed {seed}: {res.iteration} iterations ({time.time() - t0:.0f} s) -> {workdir}")
-  return workdir
+  return workdir, res.state.policy_params
 
 
 def run_slug(name: str) -> str:
@@ -181,7 +201,7 @@ def run_slug(name: str) -> str:
 
 
 # -- figures ------------------------------------------------------------------------------------------
-def score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str) -> str:
+def score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str, fast_compile: bool = False) -> str:
   """One DecompGAIL rollout per scene with the decomposed discriminator's scores, as a rollout .npz.
 
   Extra per-agent arrays [S, 1, A, 16]: reward (r_t^i), scene_realism (S_t^i) and inter_with_sdc
@@ -206,7 +226,8 @@ def score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str) -> str:
     r, _ = gail_batch.rewards(pol, data.policy, run.spec.loss)
     return ro, pol, r
 
-  ro, pol, r = jax.device_get(jax.jit(fn)(run.policy_params, run.disc_params, sb, jax.random.key(seed)))
+  jfn = jax.jit(fn, compiler_options=FAST_COMPILE if fast_compile else None)
+  ro, pol, r = jax.device_get(jfn(run.policy_params, run.disc_params, sb, jax.random.key(seed)))
   d = sim_out.rollout_arrays(ro, sb, ids)
   d["reward"] = np.asarray(r, np.float32)
   d["scene_realism"] = np.asarray(jax.nn.sigmoid(pol.scene_logit), np.float32)
@@ -221,7 +242,27 @@ def score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str) -> str:
         for k in np.flatnonzero(mask[s, 0, sdc, t]):
           inter[s, 0, idx[s, 0, sdc, t, k], t] = I[s, 0, sdc, t, k]
   d["inter_with_sdc"] = inter
-  np.savez(path, **d)
+  tmp = f"{path}.tmp-{os.getpid()}"
+  with open(tmp, "wb") as f:
+    np.savez(f, **d)
+  os.replace(tmp, path)
+  return path
+
+
+def ensure_score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str, source,
+                          fast_compile: bool = False) -> str:
+  """`score_rollouts`, reused when `path` exists and its sidecar `path`.json names the same scenes and run."""
+  key = {"scenario_ids": list(ids), "seed": int(seed), "workdir": os.path.abspath(gail_workdir), "source": source}
+  side = path + ".json"
+  if os.path.isfile(path) and os.path.isfile(side):
+    with open(side) as f:
+      if json.load(f) == key:
+        log(f"{os.path.basename(path)}: reused")
+        return path
+  t0 = time.time()
+  score_rollouts(gail_workdir, scenes, ids, seed, path, fast_compile)
+  _write_json(side, key)
+  log(f"{os.path.basename(path)}: discriminator scores of {len(ids)} DecompGAIL rollouts ({time.time() - t0:.0f} s)")
   return path
 
 
