@@ -5,6 +5,8 @@ Everything is float32. The box distance uses the closed form of wosac.md 3.3: th
 support values over the 8 edge normals when the cores intersect (minus the penetration depth),
 otherwise the smallest of the 32 vertex-to-edge distances; all of it on the pairwise corner
 differences a_i - b_j, which are exactly the points the official Minkowski sum is built from.
+With `candidates`, the nearest-object distance visits objects in increasing order of a
+bounding-circle lower bound and stops once no unvisited object can be nearer (exact).
 """
 from __future__ import annotations
 
@@ -81,23 +83,30 @@ def core_signed_distance(ax, ay, a_heading, bx, by, b_heading) -> jax.Array:
   return jnp.where(inside, -penetration, gap)
 
 
-def distance_to_nearest_object(ego: dict, other: dict, self_mask: jax.Array) -> jax.Array:
+def _rounded(b: dict):
+  """(corner radius f32 [N, T], core corners cx, cy f32 [N, T, 4]) of the rounded boxes b."""
+  r = jnp.minimum(b["length"], b["width"]) * np.float32(CORNER_ROUNDING_FACTOR) / np.float32(2.0)
+  cx, cy = box_corners(b["x"], b["y"], b["length"] - np.float32(2.0) * r, b["width"] - np.float32(2.0) * r,
+                       b["heading"])
+  return r, cx, cy
+
+
+def distance_to_nearest_object(ego: dict, other: dict, self_mask: jax.Array, candidates: int | None = None) -> jax.Array:
   """Signed distance from each evaluated object to its nearest other object (rounded boxes).
 
   Args:
     ego: dict of f32 [K, T] "x", "y", "length", "width", "heading" and bool [K, T] "valid".
     other: the same keys with [A, T] arrays (all sim agents, ego included; padding invalid).
     self_mask: bool [K, A], True where ego k is object a.
+    candidates: None: every (ego, object) pair. Otherwise the exact pruned search
+      (`_pruned_nearest_object`), `candidates` objects per round; the same values.
   Returns:
     f32 [K, T]; 1e10 where no other valid object exists (or the ego is invalid).
   """
-  def rounded(b):
-    r = jnp.minimum(b["length"], b["width"]) * np.float32(CORNER_ROUNDING_FACTOR) / np.float32(2.0)
-    cx, cy = box_corners(b["x"], b["y"], b["length"] - np.float32(2.0) * r, b["width"] - np.float32(2.0) * r,
-                         b["heading"])
-    return r, cx, cy
-  re, ex, ey = rounded(ego)
-  ro, ox, oy = rounded(other)
+  if candidates is not None and candidates < other["x"].shape[0]:
+    return _pruned_nearest_object(ego, other, self_mask, candidates)
+  re, ex, ey = _rounded(ego)
+  ro, ox, oy = _rounded(other)
   d = core_signed_distance(ex[:, None], ey[:, None], ego["heading"][:, None],
                            ox[None], oy[None], other["heading"][None])  # [K, A, T]
   d = d - re[:, None] - ro[None]
@@ -105,6 +114,60 @@ def distance_to_nearest_object(ego: dict, other: dict, self_mask: jax.Array) -> 
   ok = ego["valid"][:, None] & other["valid"][None]
   d = jnp.where(ok, d, EXTREMELY_LARGE_DISTANCE)
   return jnp.min(d, axis=1)
+
+
+def _pruned_nearest_object(ego: dict, other: dict, self_mask: jax.Array, candidates: int) -> jax.Array:
+  """`distance_to_nearest_object` visiting, per (ego, step), objects in increasing lower-bound order.
+
+  Both shapes lie within their boxes' circumcircles, so the signed distance (gap, or minus the
+  penetration depth, which the circles' own overlap bounds) is >= centre distance - both half
+  diagonals. `candidates` unvisited objects with the smallest bound are evaluated per round (the same
+  float32 formula as the brute force, on the same operands) until every query's next bound, less a
+  float32 rounding margin, exceeds its best value: the minimum is then the brute-force minimum. The
+  self pair and invalid pairs, which the brute force sets to >= 1e10 (which rounds to 1e10), are never
+  candidates; the result is capped at 1e10 as there.
+  """
+  K, T = ego["x"].shape
+  A = other["x"].shape[0]
+  k = candidates
+  inf = np.float32(np.inf)
+  re, ex, ey = _rounded(ego)
+  ro, ox, oy = _rounded(other)
+  half_diag = lambda b: np.float32(0.5) * jnp.sqrt(b["length"] * b["length"] + b["width"] * b["width"])
+  cdx = other["x"][None] - ego["x"][:, None]  # [K, A, T]
+  cdy = other["y"][None] - ego["y"][:, None]
+  lb = jnp.sqrt(cdx * cdx + cdy * cdy) - half_diag(ego)[:, None] - half_diag(other)[None]
+  ok = ego["valid"][:, None] & other["valid"][None] & ~self_mask[..., None]
+  lb = jnp.where(ok, lb, inf)
+  lb = jnp.moveaxis(lb, 1, 2).reshape(K * T, A)  # queries (k, t) x objects
+  # float32 rounding of corners and differences at |coordinate| scale: a generous bound on the error.
+  scale = jnp.abs(ego["x"]) + jnp.abs(ego["y"])
+  slack = (np.float32(1e-3) + np.float32(8e-6) * scale).reshape(-1)
+  Q = K * T
+  q_t = jnp.tile(jnp.arange(T), K)
+  flat = lambda v: v.reshape((Q,) + v.shape[2:])
+  e_cx, e_cy, e_h, e_r = flat(ex), flat(ey), flat(ego["heading"]), flat(re)
+  o_cx, o_cy = jnp.swapaxes(ox, 0, 1), jnp.swapaxes(oy, 0, 1)  # [T, A, 4]
+  o_h, o_r = other["heading"].T, ro.T  # [T, A]
+
+  def cond(state):
+    lb_left, best = state
+    nxt = jnp.min(lb_left, axis=-1)
+    return jnp.any((nxt < inf) & (nxt * np.float32(1.0 - 1e-5) - slack <= best))
+
+  def body(state):
+    lb_left, best = state
+    neg, idx = jax.lax.top_k(-lb_left, k)  # [Q, k]
+    fresh = -neg < inf
+    t = q_t[:, None]
+    d = core_signed_distance(e_cx[:, None], e_cy[:, None], e_h[:, None], o_cx[t, idx], o_cy[t, idx], o_h[t, idx])
+    d = d - e_r[:, None] - o_r[t, idx]
+    m = jnp.min(jnp.where(fresh, d, inf), axis=-1)
+    lb_left = lb_left.at[jnp.arange(Q)[:, None], idx].set(inf)
+    return lb_left, jnp.minimum(best, m)
+
+  _, best = jax.lax.while_loop(cond, body, (lb, jnp.full((Q,), inf)))
+  return jnp.minimum(best, EXTREMELY_LARGE_DISTANCE).reshape(K, T)
 
 
 def time_to_collision(ego: dict, other: dict) -> jax.Array:

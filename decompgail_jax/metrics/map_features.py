@@ -69,11 +69,18 @@ class SearchConfig:
   at a fraction of the cost.
   max_lane_len: a static bound >= the longest surface-street lane (points) for the stop-point search
   window (None: search all lane slots); a lane longer than it voids the certificate.
+  group: `distance_to_road_edge` searches the corners of `group` consecutive steps of one object as
+  one query group (one shared block order, bounded by the group's bounding box; see
+  `grouped_pruned_argmin`).
+  objects: with prune=True, the nearest-object distance evaluates this many objects per round in
+  increasing order of a bounding-circle bound (`interaction.distance_to_nearest_object`), exactly.
   """
   prune: bool = False
   block: int = 32
   candidates: int = 8
   max_lane_len: int | None = None
+  group: int = 8
+  objects: int = 8
 
 
 def _block_boxes(lo: jax.Array, hi: jax.Array, valid: jax.Array, block: int) -> tuple[jax.Array, jax.Array]:
@@ -149,6 +156,56 @@ def pruned_argmin(points: jax.Array, lb_points: jax.Array, lo: jax.Array, hi: ja
   # Queries with no valid slot at all (every box empty) fall back to slot 0, as argmin over 1e10s does.
   best = jnp.where(best == big, 0, best)
   return best.astype(jnp.int32), jnp.ones((Q,), bool)
+
+
+def grouped_pruned_argmin(points: jax.Array, lb_points: jax.Array, point_ok: jax.Array, lo: jax.Array,
+                          hi: jax.Array, data, dist_fn, search: SearchConfig) -> jax.Array:
+  """`pruned_argmin` for G groups of P nearby query points that share one block order: i32 [G, P].
+
+  A group's lower bound to a block is the distance between the bounding box of its points (in the
+  space of lb_points f32 [G, P, D], counting only point_ok bool [G, P]) and the block box, which is
+  <= every member's own bound. Blocks are visited per group in increasing bound order, `candidates`
+  per round, until no member's best distance can be beaten by an unvisited block; the answer is the
+  brute-force first-index argmin for every point with point_ok (rows without it get an arbitrary slot).
+  points: f32 [G, P, D']; dist_fn(points [G, P, D'], data leaves [G, C, ...]) -> f32 [G, P, C].
+  """
+  B = search.block
+  nb = lo.shape[0]
+  k = min(search.candidates, nb)
+  blocked = _blocked(data, B)
+  G, P = point_ok.shape
+  inf = np.float32(np.inf)
+  big = jnp.int32(np.iinfo(np.int32).max)
+  glo = jnp.min(jnp.where(point_ok[..., None], lb_points, inf), axis=1)  # [G, D]
+  ghi = jnp.max(jnp.where(point_ok[..., None], lb_points, -inf), axis=1)
+  gap = jnp.maximum(jnp.maximum(lo[None] - ghi[:, None], glo[:, None] - hi[None]), 0.0)
+  lb = jnp.sqrt(jnp.sum(gap * gap, axis=-1))  # [G, nb]
+  lb = jnp.where(jnp.all(lo <= hi, axis=-1)[None] & jnp.any(point_ok, axis=1)[:, None], lb, inf)
+  margin = lambda v: v * np.float32(1.0 - 1e-5) - np.float32(1e-5)
+  done_d = jnp.where(point_ok, inf, -inf)  # rows without point_ok never ask for another round.
+
+  def cond(state):
+    lb_left, best_d, _ = state
+    nxt = jnp.min(lb_left, axis=-1)[:, None]
+    return jnp.any((nxt < inf) & (margin(nxt) <= best_d))
+
+  def body(state):
+    lb_left, best_d, best_i = state
+    neg, blocks = jax.lax.top_k(-lb_left, k)  # [G, k]
+    fresh = -neg < inf
+    cand = jax.tree.map(lambda a: a[blocks].reshape((G, k * B) + a.shape[2:]), blocked)
+    slots = (blocks[:, :, None] * B + jnp.arange(B, dtype=jnp.int32)[None, None]).reshape(G, -1)
+    d = dist_fn(points, cand)  # [G, P, kB]
+    d = jnp.where(jnp.repeat(fresh, B, axis=-1)[:, None], d, inf)
+    m = jnp.min(d, axis=-1)
+    mi = jnp.min(jnp.where(d == m[..., None], slots[:, None], big), axis=-1)
+    take = (m < best_d) | ((m == best_d) & (mi < best_i))
+    lb_left = lb_left.at[jnp.arange(G)[:, None], blocks].set(inf)
+    return lb_left, jnp.where(take, m, best_d), jnp.where(take, mi, best_i)
+
+  init = (lb, done_d, jnp.full((G, P), big))
+  _, _, best = jax.lax.while_loop(cond, body, init)
+  return jnp.where(best == big, 0, best).astype(jnp.int32)
 
 
 @flax.struct.dataclass
@@ -232,7 +289,11 @@ def signed_distance_to_road_edge(points: jax.Array, segs: RoadEdgeSegments,
   The segment is chosen by the z-stretched 3D distance; the value is its 2D distance.
   """
   best, certified = nearest_road_edge_segment(points, segs, search)
+  return _signed_distance_at(points, segs, best), certified
 
+
+def _signed_distance_at(points: jax.Array, segs: RoadEdgeSegments, best: jax.Array) -> jax.Array:
+  """f32 [Q]: the signed 2D distance of points f32 [Q, 3] to their chosen segment slots i32 [Q]."""
   def at(j):
     return _segment_terms(points, segs.start[j], segs.vec[j])
   t, res, n = at(best)
@@ -243,7 +304,28 @@ def signed_distance_to_road_edge(points: jax.Array, segs: RoadEdgeSegments,
   sign_after = jnp.where(segs.convex_next[best], jnp.maximum(n, n_next), jnp.minimum(n, n_next))
   sign = jnp.where((t < 0.0) & (prev >= 0), sign_before, jnp.where((t > 1.0) & (nxt >= 0), sign_after, n))
   d2 = jnp.sqrt(res[..., 0] * res[..., 0] + res[..., 1] * res[..., 1])
-  return sign * d2, certified
+  return sign * d2
+
+
+def _grouped_nearest_road_edge(corners_xyz: jax.Array, valid: jax.Array, segs: RoadEdgeSegments,
+                               search: SearchConfig) -> jax.Array:
+  """i32 [K, T, 4]: nearest segment slot of every corner f32 [K, T, 4, 3] (exact where valid [K, T]).
+
+  The 4 corners of `search.group` consecutive steps of one object form one query group.
+  """
+  K, T = valid.shape
+  g = max(1, min(search.group, T))
+  pad = (-T) % g
+  c = jnp.concatenate([corners_xyz, jnp.zeros((K, pad, 4, 3), corners_xyz.dtype)], axis=1)
+  ok = jnp.concatenate([valid, jnp.zeros((K, pad), bool)], axis=1)
+  pts = c.reshape(-1, g * 4, 3)
+  ok = jnp.repeat(ok.reshape(-1, g), 4, axis=-1)
+  stretch = np.array([1.0, 1.0, Z_STRETCH], np.float32)
+  a, b = segs.start * stretch, (segs.start + segs.vec) * stretch
+  lo, hi = _block_boxes(jnp.minimum(a, b), jnp.maximum(a, b), segs.valid, search.block)
+  dist = lambda p, cd: _road_edge_d3(p[:, :, None, :], cd[0][:, None], cd[1][:, None], cd[2][:, None])
+  best = grouped_pruned_argmin(pts, pts * stretch, ok, lo, hi, (segs.start, segs.vec, segs.valid), dist, search)
+  return best.reshape(K, T + pad, 4)[:, :T]
 
 
 def distance_to_road_edge(corners_xyz: jax.Array, valid: jax.Array, segs: RoadEdgeSegments,
@@ -253,13 +335,21 @@ def distance_to_road_edge(corners_xyz: jax.Array, valid: jax.Array, segs: RoadEd
   Args:
     corners_xyz: f32 [K, T, 4, 3] bottom corners of the un-rounded boxes.
     valid: bool [K, T].
-    chunk: query points per sequential chunk (bounds the [chunk, E] working set).
+    chunk: query points per sequential chunk of the brute-force search (bounds the [chunk, E] working set).
+    search: with prune=True, the grouped exact search (`grouped_pruned_argmin`) over the corners of
+      `search.group` steps at a time.
   Returns:
     (f32 [K, T], bool [] certified).
   """
   K, T = valid.shape
-  d, ok = chunked_map(lambda x: signed_distance_to_road_edge(x, segs, search), corners_xyz.reshape(-1, 3), chunk)
-  d = jnp.max(d.reshape(K, T, 4), axis=-1)
+  if search.prune:
+    best = _grouped_nearest_road_edge(corners_xyz, valid, segs, search)
+    d = _signed_distance_at(corners_xyz.reshape(-1, 3), segs, best.reshape(-1)).reshape(K, T, 4)
+    ok = jnp.bool_(True)
+  else:
+    d, ok = chunked_map(lambda x: signed_distance_to_road_edge(x, segs, search), corners_xyz.reshape(-1, 3), chunk)
+    d = d.reshape(K, T, 4)
+  d = jnp.max(d, axis=-1)
   return jnp.where(valid, d, -EXTREMELY_LARGE_DISTANCE), jnp.all(ok)
 
 
@@ -383,20 +473,45 @@ def red_light_violation(xy: jax.Array, valid: jax.Array, lanes: LaneSegments, si
     xy: f32 [K, T, 2] box centres over a window of steps (the first one only serves as t - 1).
     valid: bool [K, T].
     sig: the signal geometry of the SAME T steps.
-    chunk: query points per sequential chunk of the nearest-lane search.
+    chunk: query points per chunk of the nearest-lane search, which runs only at the steps where a
+      signal lane is crossed on red (the only steps where the lane matters).
   Returns:
     (bool [K, T - 1] violation at window steps 1..T-1, bool [] certified).
   """
   K, T = valid.shape
-  seg, ok = chunked_map(lambda q: nearest_lane_segment(q, lanes, search), xy.reshape(-1, 2), chunk)
-  seg = seg.reshape(K, T)
-  cur_lane = lanes.lane_id[seg]  # [K, T]
   rel = xy[:, :, None, :] - sig.seg_start[None]  # [K, T, L, 2]
   obj_t = _div_no_nan(rel[..., 0] * sig.seg_vec[None, ..., 0] + rel[..., 1] * sig.seg_vec[None, ..., 1],
                       sig.seg_len2[None])
   behind = obj_t < sig.stop_t[None]
   ahead = obj_t > sig.stop_t[None]
   crossed = behind[:, :-1] & ahead[:, 1:]  # [K, T-1, L]
-  hit = (valid[:, 1:, None] & (cur_lane[:, 1:, None] == sig.lane_id[None, None]) & sig.is_stop[None, 1:]
-         & sig.lane_ok[None, None] & crossed)
-  return jnp.any(hit, axis=-1), jnp.all(ok)
+  cand = valid[:, 1:, None] & sig.is_stop[None, 1:] & sig.lane_ok[None, None] & crossed
+  # The nearest lane only matters where some signal lane is crossed on red (rare): search those
+  # steps alone, compacted into fixed chunks of a while loop (everywhere else `hit` is False anyway).
+  need = jnp.any(cand, axis=-1).reshape(-1)  # [K * (T - 1)]
+  seg = _compacted_nearest_lane(xy[:, 1:].reshape(-1, 2), need, lanes, search, min(chunk, need.shape[0]))
+  cur_lane = lanes.lane_id[seg].reshape(K, T - 1)
+  hit = cand & (cur_lane[..., None] == sig.lane_id[None, None])
+  return jnp.any(hit, axis=-1), jnp.bool_(True)
+
+
+def _compacted_nearest_lane(points: jax.Array, need: jax.Array, lanes: LaneSegments, search: SearchConfig,
+                            chunk: int) -> jax.Array:
+  """i32 [Q]: `nearest_lane_segment` of points f32 [Q, 2] where need bool [Q] holds, 0 elsewhere.
+
+  The needed rows are gathered (in order) into chunks of `chunk` rows, and a while loop runs only
+  ceil(#needed / chunk) chunks; pruned searches are exact (their certificate is always True).
+  """
+  Q = points.shape[0]
+  n = jnp.sum(need.astype(jnp.int32))
+  order = jnp.nonzero(need, size=Q, fill_value=Q)[0].astype(jnp.int32)  # needed rows first
+  order = jnp.concatenate([order, jnp.full((chunk,), Q, jnp.int32)])
+  pts = jnp.concatenate([points, jnp.zeros((1, 2), points.dtype)])
+
+  def body(state):
+    i, out = state
+    rows = jax.lax.dynamic_slice(order, (i * chunk,), (chunk,))
+    seg, _ = nearest_lane_segment(pts[rows], lanes, search)
+    return i + 1, out.at[rows].set(seg, mode="drop")
+  _, out = jax.lax.while_loop(lambda st: st[0] * chunk < n, body, (jnp.int32(0), jnp.zeros((Q,), jnp.int32)))
+  return out

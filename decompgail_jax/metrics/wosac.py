@@ -120,7 +120,7 @@ def _full_trajectories(scene: Scene, rollouts: Rollouts):
 
 
 def compute_features(scene: Scene, rollouts: Rollouts, *, max_eval: int = 16, sample_batch: int | None = None,
-                     edge_chunk: int = 512, lane_chunk: int = 512,
+                     edge_chunk: int = 512, lane_chunk: int = 32,
                      search: map_features.SearchConfig = map_features.SearchConfig()) -> SceneFeatures:
   """The per-step features of the log and every rollout, for the evaluated slots (see `SceneFeatures`)."""
   C = CURRENT_INDEX + 1
@@ -150,7 +150,8 @@ def compute_features(scene: Scene, rollouts: Rollouts, *, max_eval: int = 16, sa
     ego = dict(x=fut(sx[eval_index]), y=fut(sy[eval_index]), length=fut(ex_box[..., 0]),
                width=fut(ex_box[..., 1]), heading=fut(sh[eval_index]),
                valid=fut(sv[eval_index]) & eval_ok[:, None], speed=fut(speed2d)[:K])
-    dist = interaction.distance_to_nearest_object(ego, other, self_mask)
+    dist = interaction.distance_to_nearest_object(ego, other, self_mask,
+                                                  candidates=search.objects if search.prune else None)
     ttc = interaction.time_to_collision(ego, other)
     # Road edge: the 4 bottom corners of the plain boxes.
     cx, cy = interaction.box_corners(ego["x"], ego["y"], ego["length"], ego["width"], ego["heading"])
@@ -232,7 +233,7 @@ def metrics_from_features(f: SceneFeatures, config: MetricsConfig) -> dict[str, 
 
 def compute_scene_metrics(scene: Scene, rollouts: Rollouts, config: MetricsConfig, *, max_eval: int = 16,
                           sample_batch: int | None = None, edge_chunk: int = 512,
-                          lane_chunk: int = 512) -> dict[str, jax.Array]:
+                          lane_chunk: int = 32) -> dict[str, jax.Array]:
   """Every `SimAgentMetrics` field (f32 scalars) for one scene and its R rollouts (exact searches).
 
   Pure and jit-able (`config`, `max_eval`, `sample_batch` and the chunks are static); vmap it over a
@@ -245,14 +246,19 @@ def compute_scene_metrics(scene: Scene, rollouts: Rollouts, config: MetricsConfi
 
 def compute_scene_metrics_pruned(scene: Scene, rollouts: Rollouts, config: MetricsConfig, *, max_eval: int = 16,
                                  search: map_features.SearchConfig = map_features.SearchConfig(prune=True),
-                                 sample_batch: int | None = None, chunk: int = 4096) -> tuple[dict, jax.Array]:
-  """`compute_scene_metrics` with pruned map searches: (metrics, bool [] certified).
+                                 sample_batch: int | None = None, chunk: int = 4096,
+                                 lane_chunk: int = 32) -> tuple[dict, jax.Array]:
+  """`compute_scene_metrics` with the pruned exact searches: (metrics, bool [] certified).
+
+  Pruned: the road-edge and lane searches (`map_features.SearchConfig`) and the nearest-object
+  distance (`search.objects` objects per round); the lane search runs only at steps that cross a
+  stop line on red (in every mode). `lane_chunk`: those steps per round of the lane search.
 
   Where `certified` is True the metrics equal the exact ones; otherwise rerun the scene with
   `compute_scene_metrics` (`evaluate_rollouts` does this automatically).
   """
   feats = compute_features(scene, rollouts, max_eval=max_eval, sample_batch=sample_batch, edge_chunk=chunk,
-                           lane_chunk=chunk, search=search)
+                           lane_chunk=lane_chunk, search=search)
   return metrics_from_features(feats, config), feats.certified
 
 
