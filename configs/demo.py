@@ -79,7 +79,7 @@ def get_config(arg=None):
     c.bc_steps = 2
     c.bc_batch = 2
     c.bc_eval = False
-    c.bc_overrides = ["train.tensorboard=False"]
+    c.bc_overrides = ["train.tensorboard=False", "train.fast_compile=True"]
     c.gail_batch = 2
     c.gail_overrides = ["gail.fast_compile=True", "gail.progress=False", "gail.tensorboard=False",
                         "rollout.num_rollouts=1", "disc.num_temporal_layers=1", "disc.num_map_layers=1",

@@ -285,7 +285,7 @@ def make_discriminator(cfg: DiscConfig) -> nn.Module:
 
 def param_shapes(disc: nn.Module, map_feats: MapFeatures, inp: AgentInputs) -> dict:
   """The parameter tree's shapes (`jax.eval_shape` of `init`, nothing computed)."""
-  return jax.eval_shape(lambda k: disc.init(k, map_feats, inp)["params"], jax.random.key(0))
+  return jax.eval_shape(lambda k, m, a: disc.init(k, m, a)["params"], jax.random.key(0), map_feats, inp)
 
 
 def init_params(disc: nn.Module, seed: int, map_feats: MapFeatures, inp: AgentInputs) -> dict:

@@ -210,16 +210,22 @@ def make_iteration_fn(spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile: boo
 # Set-up helpers.
 
 def template_inputs(config: ml_collections.ConfigDict, table: agent_tok.VocabTable, hidden: int):
-  """Zero inputs of one scene at the configured sizes: (map tokens, MapFeatures, AgentInputs)."""
+  """Inputs of one scene at the configured sizes, as shapes only (`jax.ShapeDtypeStruct` trees):
+  (map tokens, MapFeatures, AgentInputs), for `eval_shape`-based inits. Traced, never run: run
+  eagerly, tokenizing a zero scene costs ~180 small compiles (~20 s on CPU)."""
   d = config.data
   shapes = scene_lib.scene_shapes(d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points,
                                   d.max_signal_lanes, d.num_steps)
-  scene = scene_lib.Scene.from_dict({k: jnp.zeros(s, dt) for k, (s, dt) in shapes.items()})
-  tokens = agent_tok.tokenize_scene(scene, table)
-  mt = map_tok.map_tokens(scene)
-  M = mt.pos.shape[0]
-  mf = MapFeatures(feat=jnp.zeros((M, hidden), jnp.float32), pos=mt.pos, theta=mt.theta, mask=mt.mask)
-  return mt, mf, agent_inputs(tokens, table, scene.agent_shape)
+
+  def build():
+    scene = scene_lib.Scene.from_dict({k: jnp.zeros(s, dt) for k, (s, dt) in shapes.items()})
+    tokens = agent_tok.tokenize_scene(scene, table)
+    mt = map_tok.map_tokens(scene)
+    M = mt.pos.shape[0]
+    mf = MapFeatures(feat=jnp.zeros((M, hidden), jnp.float32), pos=mt.pos, theta=mt.theta, mask=mt.mask)
+    return mt, mf, agent_inputs(tokens, table, scene.agent_shape)
+
+  return jax.eval_shape(build)
 
 
 def _check_like(got, want, where: str) -> None:
@@ -301,7 +307,7 @@ def initial_state(config, spec: GailSpec, init: str | None, table, vocab_hash: s
   model = SmartPolicy(spec.model)
   disc = disc_lib.make_discriminator(spec.disc)
   mt, mf, inp = template_inputs(config, table, spec.model.hidden_dim)
-  p_shapes = jax.eval_shape(lambda k: model.init(k, mt, inp)["params"], jax.random.key(0))
+  p_shapes = jax.eval_shape(lambda k, m, a: model.init(k, m, a)["params"], jax.random.key(0), mt, inp)
   d_shapes = disc_lib.param_shapes(disc, mf, inp)
   key = jax.random.key(int(config.gail.seed))
   abstract = jax.eval_shape(lambda p, d, k: init_state(p, d, spec, k), p_shapes, d_shapes, key)
