@@ -7,8 +7,8 @@ For each preset and agent count: S synthetic scenes (`dummy_scene`: all agents r
 a random-init policy and a 2048-token kinematic vocabulary; compiles `make_rollout_fn` once
 (compile time reported apart), then times `repeats` calls (the best is reported). Prints
 scenes/s, agent-steps/s (simulated agents x rollouts x 16 decisions per second), XLA's memory
-estimate of the compiled call (arguments + outputs + temporaries), the process peak RSS, and XLA's
-flop count of the call with the rate achieved (compare with a large GEMM on the same machine).
+estimate of the compiled call (arguments + outputs + temporaries) and the process peak RSS. (No
+flop count: XLA's cost analysis counts the body of the 16-step scan once.)
 Peer reference (issue 6): CAT-K's PyTorch SMART-tiny needs ~55 s for 32 rollouts of a 50-agent
 scene with 2121 map tokens on the same 2 cores; the last line is `speedup_vs_catk=<float>` for
 the tiny preset at the agent count closest to 50 (32 rollouts of one scene vs 55 s).
@@ -51,9 +51,6 @@ def bench_one(preset: str, agents: int, rollouts: int, num_scenes: int, map_toke
   t0 = time.perf_counter()
   compiled = fn.lower(params, scenes, keys, table).compile()
   compile_s = time.perf_counter() - t0
-  cost = compiled.cost_analysis()
-  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  gflop = float(cost.get("flops", float("nan"))) / 1e9 if cost else float("nan")
   mem = compiled.memory_analysis()
   est = None
   if mem is not None:
@@ -65,7 +62,7 @@ def bench_one(preset: str, agents: int, rollouts: int, num_scenes: int, map_toke
     best = min(best, time.perf_counter() - t0)
   steps = num_scenes * rollouts * agents * 16
   return dict(preset=preset, agents=agents, rollouts=rollouts, scenes=num_scenes, map_tokens=map_tokens,
-              compile_s=compile_s, run_s=best, gflop=gflop, scenes_per_s=num_scenes / best, agent_steps_per_s=steps / best,
+              compile_s=compile_s, run_s=best, scenes_per_s=num_scenes / best, agent_steps_per_s=steps / best,
               xla_mem_mib=est, peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 
 
@@ -79,6 +76,8 @@ def main(argv=None) -> int:
   p.add_argument("--vocab", type=int, default=2048)
   p.add_argument("--repeats", type=int, default=2)
   a = p.parse_args(argv)
+  from decompgail_jax.benchmarks.roofline import gemm_peak_gflops
+  print(f"gemm_peak_gflops={gemm_peak_gflops():.0f} (a jitted 2048x2048 f32 matmul: this machine's scale)", flush=True)
   print(f"devices: {jax.device_count()} x {jax.devices()[0].platform}; rollouts={a.rollouts} scenes={a.scenes} "
         f"map_tokens={a.map_tokens} vocab={a.vocab}", flush=True)
   rows = []
@@ -89,8 +88,7 @@ def main(argv=None) -> int:
       mem = "n/a" if r["xla_mem_mib"] is None else f"{r['xla_mem_mib']:.0f}"
       print(f"{preset:5s} agents={agents:4d} compile={r['compile_s']:7.1f}s run={r['run_s']:8.2f}s "
             f"scenes/s={r['scenes_per_s']:8.3f} agent-steps/s={r['agent_steps_per_s']:10.0f} "
-            f"xla_mem={mem}MiB peak_rss={r['peak_rss_mib']:.0f}MiB gflop={r['gflop']:.0f} "
-            f"({r['gflop'] / r['run_s']:.0f} GFLOP/s)", flush=True)
+            f"xla_mem={mem}MiB peak_rss={r['peak_rss_mib']:.0f}MiB", flush=True)
   tiny = [r for r in rows if r["preset"] == "tiny"]
   if tiny and a.rollouts == 32:
     r = min(tiny, key=lambda r: (abs(r["agents"] - CATK_AGENTS), r["agents"]))

@@ -92,6 +92,8 @@ def main(argv=None) -> int:
   p.add_argument("--steps", type=int, default=5)
   p.add_argument("--vocab-size", type=int, default=2048)
   args = p.parse_args(argv)
+  from decompgail_jax.benchmarks.roofline import gemm_peak_gflops
+  print(f"gemm_peak_gflops={gemm_peak_gflops():.0f} (a jitted 2048x2048 f32 matmul: this machine's scale)", flush=True)
   print(f"# {mesh_lib.describe()}; map tokens {args.map_tokens}; vocab {args.vocab_size}")
   rows = []
   for preset in args.presets.split(","):
