@@ -23,9 +23,10 @@ from decompgail_jax.sim.rollout import make_rollout_fn, scene_keys
 from decompgail_jax.submission import validate_rollouts
 from decompgail_jax.tokens import agent as agent_tok
 from decompgail_jax.tokens import map as map_tok
+from decompgail_jax.xla_options import FAST_COMPILE
 
 S, A, M, R, V = 8, 8, 32, 4, 64
-FAST = {"xla_backend_optimization_level": 0}  # faster XLA compiles for tests
+FAST = FAST_COMPILE  # faster XLA compiles for tests
 HIDDEN = 5      # scenes 1 and 2: agent 5 is real but invalid at the current step
 GAP = (4, 2)    # scene 4, agent 2: a gap at steps 40..52 (log tokens 7..10 invalid)
 

@@ -21,6 +21,7 @@ import ml_collections
 import numpy as np
 
 from decompgail_jax.errors import UserError
+from decompgail_jax.xla_options import FAST_COMPILE
 
 SPLIT_CACHE = {"train": "training", "val": "validation", "test": "testing"}
 
@@ -116,7 +117,6 @@ def evaluate(scenes, ids, rollouts, path: str, batch_size: int = 4, key=None) ->
 
 
 # XLA optimisation level 0 (the demo's fast_compile): on CPU about half the compile time.
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
 @functools.lru_cache(maxsize=4)

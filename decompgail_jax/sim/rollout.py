@@ -198,7 +198,7 @@ def make_rollout_fn(model: SmartPolicy, cfg: RolloutConfig, mesh: Mesh | None = 
 
   Scenes, keys and outputs are split along the scene axis (S must be a multiple of the mesh
   size); params and table are replicated. mesh=None: no sharding constraints (one device).
-  compiler_options: passed to XLA (tests use {'xla_backend_optimization_level': 0}: faster compiles).
+  compiler_options: passed to XLA (tests use `xla_options.FAST_COMPILE`: faster compiles).
   """
   fn = lambda params, scenes, keys, table: rollout(params, model, scenes, keys, cfg, table)
   if mesh is None:

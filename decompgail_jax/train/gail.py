@@ -53,6 +53,7 @@ from decompgail_jax.tokens import map as map_tok
 from decompgail_jax.train import checkpointing, mesh as mesh_lib, metrics_log, optim
 from decompgail_jax.train.bc import StopSignals, TrainingDivergedError
 from decompgail_jax.train.gail_config import GailLossConfig
+from decompgail_jax.xla_options import FAST_COMPILE
 
 _log = logging.getLogger(__name__)
 
@@ -188,9 +189,6 @@ def gail_iteration(state: GailState, batch, table: agent_tok.VocabTable, *, spec
   new_state = state.replace(step=state.step + 1, policy_params=policy_params, policy_opt_state=p_opt,
                             disc_params=disc_params, disc_opt_state=d_opt)
   return new_state, metrics
-
-
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
 @functools.lru_cache(maxsize=8)
