@@ -1,5 +1,6 @@
 """Layers: masked softmax, neighbour selection, relative poses, graph attention masking, dropout."""
 import jax
+import pytest
 import jax.numpy as jnp
 import numpy as np
 
@@ -92,3 +93,53 @@ def test_graph_attention_equals_direct_keys_and_values():
     got = np.asarray(_attend(layer, p, x, src, nbr, r, mask))
     want = _reference_attention(p, x, src, np.asarray(nbr), r, np.asarray(mask), bipartite, 4, 4)
     np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-4)
+
+
+def test_hermite_lookup_exact_on_integers_and_accurate_for_smooth_functions():
+  from decompgail_jax.models.layers import TableAxis, hermite_lookup
+  fn = lambda x: jnp.stack([jnp.sin(3.0 * x), x ** 3 - x, jnp.exp(-x * x)], -1)
+  # integer inputs on a unit-spaced grid come back exactly (Hermite weights exactly 1 and 0)
+  ints = jnp.arange(-6.0, 0.0)
+  np.testing.assert_array_equal(hermite_lookup(TableAxis(-6.0, -1.0, 6), fn, ints), fn(ints))
+  # smooth function, fine grid: O(h^4) error; outside the axis the input is clamped
+  x = jax.random.uniform(jax.random.PRNGKey(0), (500,), minval=-2.0, maxval=2.0)
+  axis = TableAxis(-2.0, 2.0, 257)
+  err = np.abs(np.asarray(hermite_lookup(axis, fn, x) - fn(x))).max()
+  assert err < 1e-6, err
+  coarse = np.abs(np.asarray(hermite_lookup(TableAxis(-2.0, 2.0, 17), fn, x) - fn(x))).max()
+  assert 1e-5 < coarse < 1e-2, coarse  # the error really depends on the grid
+  np.testing.assert_allclose(hermite_lookup(axis, fn, jnp.array([5.0, -9.0])), fn(jnp.array([2.0, -2.0])),
+                             atol=1e-6)
+  # derivative with respect to x is continuous and close to fn's
+  d = jax.vmap(jax.grad(lambda t: hermite_lookup(axis, fn, t[None])[0, 0]))(x)
+  np.testing.assert_allclose(d, 3.0 * jnp.cos(3.0 * x), atol=2e-3)
+
+
+def test_fourier_embedding_table_matches_exact_values_and_gradients():
+  import math
+
+  from decompgail_jax.models.layers import FourierEmbedding, TableAxis
+  n = 1024
+  table = (TableAxis(0.0, 50.0, n), TableAxis(-math.pi, math.pi, n), TableAxis(-6.0, -1.0, 6))
+  exact = FourierEmbedding(hidden=32, num_inputs=3, num_freq=16)
+  tabled = FourierEmbedding(hidden=32, num_inputs=3, num_freq=16, table=table)
+  k1, k2, k3 = jax.random.split(jax.random.PRNGKey(1), 3)
+  x = jnp.stack([jax.random.uniform(k1, (300,), maxval=50.0),
+                 jax.random.uniform(k2, (300,), minval=-math.pi, maxval=math.pi),
+                 jax.random.randint(k3, (300,), -6, 0).astype(jnp.float32)], -1)
+  params = exact.init(jax.random.PRNGKey(2), x)
+  assert jax.tree.structure(params) == jax.tree.structure(tabled.init(jax.random.PRNGKey(2), x))
+  # frequencies at the scale BC training reaches (|f| up to ~0.06, init std 0.02), so the embedding is nonlinear
+  params = jax.tree_util.tree_map_with_path(
+      lambda p, v: v * 3.0 if "freqs" in jax.tree_util.keystr(p) else v, params)
+  ye, yt = exact.apply(params, x), tabled.apply(params, x)
+  scale = float(jnp.abs(ye).max())
+  assert float(jnp.abs(ye - yt).max()) < 1e-3 * scale
+  loss = lambda m: (lambda p: jnp.sum(jnp.tanh(m.apply(p, x))))
+  ge, gt = jax.grad(loss(exact))(params), jax.grad(loss(tabled))(params)
+  for a, b in zip(jax.tree.leaves(ge), jax.tree.leaves(gt)):
+    assert np.all(np.isfinite(b))
+    # weights before the ReLU see ~0.3% errors: grid rows near a kink fall on its other side
+    np.testing.assert_allclose(b, a, atol=1e-2 * float(jnp.abs(a).max()), rtol=0)
+  with pytest.raises(ValueError, match="2 table axes for 3 inputs"):
+    FourierEmbedding(hidden=8, num_inputs=3, table=table[:2]).init(jax.random.PRNGKey(0), x)

@@ -1,7 +1,7 @@
 """bin/benchmark rollout: closed-loop rollout throughput of the jitted engine, after compilation.
 
   bin/benchmark rollout [--presets nano,tiny] [--agents 32,64,128] [--rollouts 32] [--scenes 1]
-      [--map-tokens 2048] [--repeats 2] [--vocab 2048]
+      [--map-tokens 2048] [--repeats 2] [--vocab 2048] [--rel-table-points 1024,0]
 
 For each preset and agent count: S synthetic scenes (`dummy_scene`: all agents real, M map tokens),
 a random-init policy and a 2048-token kinematic vocabulary; compiles `make_rollout_fn` once
@@ -16,6 +16,7 @@ the tiny preset at the agent count closest to 50 (32 rollouts of one scene vs 55
 from __future__ import annotations
 
 import argparse
+import itertools
 import resource
 import time
 
@@ -35,7 +36,7 @@ def _scenes(num_scenes: int, agents: int, map_tokens: int, seed: int = 0):
 
 
 def bench_one(preset: str, agents: int, rollouts: int, num_scenes: int, map_tokens: int, vocab: int,
-              repeats: int) -> dict:
+              repeats: int, rel_table_points: int | None = None) -> dict:
   from decompgail_jax.sim import fixtures
   from decompgail_jax.sim.config import RolloutConfig
   from decompgail_jax.sim.rollout import make_rollout_fn, scene_keys
@@ -43,7 +44,8 @@ def bench_one(preset: str, agents: int, rollouts: int, num_scenes: int, map_toke
 
   table = fixtures.kinematic_table(vocab)
   scenes = _scenes(num_scenes, agents, map_tokens)
-  model, params = fixtures.init_policy(fixtures.model_cfg(preset, vocab_size=vocab), table,
+  model, params = fixtures.init_policy(fixtures.model_cfg(preset, vocab_size=vocab, **(
+      {} if rel_table_points is None else {"rel_table_points": rel_table_points})), table,
                                        jax.tree.map(lambda a: a[0], scenes))
   mesh = make_mesh() if num_scenes % jax.device_count() == 0 else None
   fn = make_rollout_fn(model, RolloutConfig(num_rollouts=rollouts), mesh)
@@ -75,20 +77,25 @@ def main(argv=None) -> int:
   p.add_argument("--map-tokens", type=int, default=2048)
   p.add_argument("--vocab", type=int, default=2048)
   p.add_argument("--repeats", type=int, default=2)
+  p.add_argument("--rel-table-points", default="",
+                 help="comma list of ModelConfig.rel_table_points to compare (0 = exact edge embeddings); "
+                      "default: the preset's")
   a = p.parse_args(argv)
+  tables = [int(x) for x in a.rel_table_points.split(",")] if a.rel_table_points else [None]
   from decompgail_jax.benchmarks.roofline import gemm_peak_gflops
   print(f"gemm_peak_gflops={gemm_peak_gflops():.0f} (a jitted 2048x2048 f32 matmul: this machine's scale)", flush=True)
   print(f"devices: {jax.device_count()} x {jax.devices()[0].platform}; rollouts={a.rollouts} scenes={a.scenes} "
         f"map_tokens={a.map_tokens} vocab={a.vocab}", flush=True)
   rows = []
-  for preset in a.presets.split(","):
-    for agents in (int(x) for x in a.agents.split(",")):
-      r = bench_one(preset, agents, a.rollouts, a.scenes, a.map_tokens, a.vocab, a.repeats)
+  for preset, agents, tp in itertools.product(a.presets.split(","), (int(x) for x in a.agents.split(",")), tables):
+    r = bench_one(preset, agents, a.rollouts, a.scenes, a.map_tokens, a.vocab, a.repeats, tp)
+    if tp == tables[0]:  # the first setting is the one compared with CAT-K
       rows.append(r)
-      mem = "n/a" if r["xla_mem_mib"] is None else f"{r['xla_mem_mib']:.0f}"
-      print(f"{preset:5s} agents={agents:4d} compile={r['compile_s']:7.1f}s run={r['run_s']:8.2f}s "
-            f"scenes/s={r['scenes_per_s']:8.3f} agent-steps/s={r['agent_steps_per_s']:10.0f} "
-            f"xla_mem={mem}MiB peak_rss={r['peak_rss_mib']:.0f}MiB", flush=True)
+    mem = "n/a" if r["xla_mem_mib"] is None else f"{r['xla_mem_mib']:.0f}"
+    tag = "" if tp is None else f" rel_table_points={tp}"
+    print(f"{preset:5s} agents={agents:4d}{tag} compile={r['compile_s']:7.1f}s run={r['run_s']:8.2f}s "
+          f"scenes/s={r['scenes_per_s']:8.3f} agent-steps/s={r['agent_steps_per_s']:10.0f} "
+          f"xla_mem={mem}MiB peak_rss={r['peak_rss_mib']:.0f}MiB", flush=True)
   tiny = [r for r in rows if r["preset"] == "tiny"]
   if tiny and a.rollouts == 32:
     r = min(tiny, key=lambda r: (abs(r["agents"] - CATK_AGENTS), r["agents"]))

@@ -1,7 +1,7 @@
 """`bin/benchmark train_step`: BC train-step throughput (forward, backward, AdamW) per model preset.
 
   bin/benchmark train_step [--presets nano,tiny] [--agents 32,64,128] [--map-tokens 2048]
-                           [--batch 1] [--steps 5] [--vocab-size 2048]
+                           [--batch 1] [--steps 5] [--vocab-size 2048] [--rel-table-points 1024,0]
 
 Builds dummy scenes (straight-line agents, random map pieces) of the given sizes, compiles the
 jitted, donated BC step over all local devices, and times `--steps` steps after one warm-up.
@@ -15,6 +15,7 @@ is `speedup_vs_catk=<float>` for the tiny preset at the agent count closest to 5
 from __future__ import annotations
 
 import argparse
+import itertools
 import resource
 import time
 
@@ -40,7 +41,8 @@ def _peak_bytes() -> tuple[int, str]:
   return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024, "host-rss"
 
 
-def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, vocab_size: int) -> dict:
+def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, vocab_size: int,
+          rel_table_points: int | None = None) -> dict:
   mesh = mesh_lib.make_mesh(jax.local_devices())
   cfg = ml_collections.ConfigDict()
   # The committed 2048-token vocabulary; other sizes are built from the config's synthetic snippets.
@@ -48,6 +50,8 @@ def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, voc
   cfg.tokens.vocab_size = vocab_size
   cfg.model = model_config(preset)
   cfg.model.vocab_size = vocab_size
+  if rel_table_points is not None:
+    cfg.model.rel_table_points = rel_table_points
   cfg.train = bc.default_train_config()
   cfg.train.global_batch = batch * mesh.size
   cfg.data = ml_collections.ConfigDict(dict(max_agents=agents, max_map_tokens=map_tokens, max_edge_points=16,
@@ -91,19 +95,24 @@ def main(argv=None) -> int:
   p.add_argument("--batch", type=int, default=1, help="scenes per device")
   p.add_argument("--steps", type=int, default=5)
   p.add_argument("--vocab-size", type=int, default=2048)
+  p.add_argument("--rel-table-points", default="",
+                 help="comma list of ModelConfig.rel_table_points to compare (0 = exact edge embeddings); "
+                      "default: the preset's")
   args = p.parse_args(argv)
+  tables = [int(x) for x in args.rel_table_points.split(",")] if args.rel_table_points else [None]
   from decompgail_jax.benchmarks.roofline import gemm_peak_gflops
   print(f"gemm_peak_gflops={gemm_peak_gflops():.0f} (a jitted 2048x2048 f32 matmul: this machine's scale)", flush=True)
   print(f"# {mesh_lib.describe()}; map tokens {args.map_tokens}; vocab {args.vocab_size}")
   rows = []
-  for preset in args.presets.split(","):
-    for a in (int(x) for x in args.agents.split(",")):
-      r = bench(preset, a, args.map_tokens, args.batch, args.steps, args.vocab_size)
+  for preset, a, tp in itertools.product(args.presets.split(","), (int(x) for x in args.agents.split(",")), tables):
+    r = bench(preset, a, args.map_tokens, args.batch, args.steps, args.vocab_size, tp)
+    if tp == tables[0]:  # the first setting is the one compared with CAT-K
       rows.append(r)
-      print(f"{r['preset']:5s} params={r['params']} agents={a:4d} scenes={r['scenes']} step={r['step_s']:.3f}s "
-            f"scenes/s={r['scenes_per_s']:.2f} tokens/s={r['tokens_per_s']:.0f} compile={r['compile_s']:.1f}s "
-            f"peak={r['peak_gb']:.2f}GiB({r['peak_kind']}) loss={r['loss']:.3f} gflop={r['gflop']:.0f} "
-            f"({r['gflop'] / r['step_s']:.0f} GFLOP/s)", flush=True)
+    tag = "" if tp is None else f" rel_table_points={tp}"
+    print(f"{r['preset']:5s} params={r['params']} agents={a:4d}{tag} scenes={r['scenes']} step={r['step_s']:.3f}s "
+          f"scenes/s={r['scenes_per_s']:.2f} tokens/s={r['tokens_per_s']:.0f} compile={r['compile_s']:.1f}s "
+          f"peak={r['peak_gb']:.2f}GiB({r['peak_kind']}) loss={r['loss']:.3f} gflop={r['gflop']:.0f} "
+          f"({r['gflop'] / r['step_s']:.0f} GFLOP/s)", flush=True)
   tiny = [r for r in rows if r["preset"] == "tiny" and r["scenes"] == 1]
   if tiny:
     r = min(tiny, key=lambda r: (abs(r["agents"] - CATK_AGENTS), r["agents"]))

@@ -115,9 +115,9 @@ class AgentDecoder(nn.Module):
     self.shape_emb = MLPLayer(H, H, name="shape_emb")
     self.motion_emb = FourierEmbedding(H, 2, F, name="motion_emb")
     self.fusion = MLPEmbedding(H, w, name="fusion")
-    self.r_t_emb = FourierEmbedding(H, 4, F, name="r_temporal")
-    self.r_map_emb = FourierEmbedding(H, 3, F, name="r_map_agent")
-    self.r_a2a_emb = FourierEmbedding(H, 3, F, name="r_agent_agent")
+    self.r_t_emb = FourierEmbedding(H, 4, F, c.rel_table(c.temporal_max_dist, c.time_window), name="r_temporal")
+    self.r_map_emb = FourierEmbedding(H, 3, F, c.rel_table(c.pl2a_radius), name="r_map_agent")
+    self.r_a2a_emb = FourierEmbedding(H, 3, F, c.rel_table(c.a2a_radius), name="r_agent_agent")
     att = lambda bip, n: GraphAttention(H, c.num_heads, c.head_dim, c.dropout, bipartite=bip, name=n)
     L = c.num_agent_layers
     self.t_attn = [att(False, f"temporal_attn_{l}") for l in range(L)]

@@ -6,6 +6,8 @@ for embeddings and Fourier frequencies, LayerNorm (eps 1e-5) with unit scale and
 """
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from typing import Sequence
 
@@ -99,10 +101,17 @@ class FourierEmbedding(nn.Module):
 
   x [..., D] -> [..., H]. Per input i: phi_i = [cos(2 pi f_i x_i), sin(2 pi f_i x_i), x_i] (2F+1),
   e_i = Linear(H)(ReLU(LN(Linear(H)(phi_i)))); out = Linear(H)(ReLU(LN(sum_i e_i + sum categorical))).
+
+  table: () evaluates every e_i at every row (exact). Otherwise one `TableAxis` per input: each
+  e_i is a function of one scalar, so it is evaluated on that axis's grid (values and slopes, from
+  the parameters, once per call) and read back by cubic Hermite interpolation. Per row this costs
+  ~1k multiply-adds per input instead of (2F+1+H) x H: otherwise the relative-pose embeddings of
+  the edges are most of the model's flops. The parameters are the same in both modes.
   """
   hidden: int
   num_inputs: int
   num_freq: int = 64
+  table: tuple = ()
 
   @nn.compact
   def __call__(self, x, categorical: Sequence[jnp.ndarray] = ()):
@@ -116,18 +125,64 @@ class FourierEmbedding(nn.Module):
     c1 = self.param("ln_bias", nn.initializers.zeros, (D, H))
     w2 = self.param("w2", batched_xavier, (D, H, H))
     b2 = self.param("b2", nn.initializers.zeros, (D, H))
+    if self.table and len(self.table) != D:
+      raise ValueError(f"FourierEmbedding: {len(self.table)} table axes for {D} inputs")
+
+    def e_i(i, xi):  # one input's MLP on rows xi [N] -> [N, H], without its output bias
+      sin, cos = sincos_turns(xi[:, None] * freqs[i])  # angle 2 pi f x: [N, F]
+      # phi_i @ w1_i without materialising phi_i (a concatenation is a full extra pass)
+      h = cos @ w1[i, :F] + sin @ w1[i, F:2 * F] + xi[:, None] * w1[i, 2 * F] + b1[i]
+      return nn.relu(standardize(h) * g1[i] + c1[i]) @ w2[i]
+
     # 2-D GEMMs over flattened rows, one per input (XLA's CPU batched einsum over D is slower).
     lead = x.shape[:-1]
     xf = x.reshape(-1, D).astype(jnp.float32)
-    sin, cos = sincos_turns(xf[..., None] * freqs)  # angle 2 pi f x: [N, D, F]
     e = b2.sum(0)
-    for i in range(D):  # phi_i @ w1_i without materialising phi_i (a concatenation is a full extra pass)
-      h = cos[:, i] @ w1[i, :F] + sin[:, i] @ w1[i, F:2 * F] + xf[:, i:i + 1] * w1[i, 2 * F] + b1[i]
-      e = e + nn.relu(standardize(h) * g1[i] + c1[i]) @ w2[i]
+    for i in range(D):
+      if self.table:
+        e = e + hermite_lookup(self.table[i], functools.partial(e_i, i), xf[:, i])
+      else:
+        e = e + e_i(i, xf[:, i])
     e = e.reshape(lead + (H,))
     for c in categorical:
       e = e + c
     return dense(H)(nn.relu(layer_norm()(e)))
+
+
+@dataclasses.dataclass(frozen=True)
+class TableAxis:
+  """A uniform grid of `n` points on [lo, hi] for one scalar input; inputs outside are clamped.
+
+  An integer-valued input on a grid through those integers is read back exactly (the Hermite
+  weights are then exactly 1 and 0)."""
+  lo: float
+  hi: float
+  n: int
+
+  def __post_init__(self):
+    if not (self.hi > self.lo and self.n >= 2):
+      raise ValueError(f"TableAxis needs hi > lo and n >= 2, got {self}")
+
+
+def hermite_lookup(axis: TableAxis, fn, x):
+  """fn: rows [N] -> [N, H], a (piecewise) smooth function of each scalar; returns fn(x) [N, H], interpolated.
+
+  fn and its derivative are evaluated on the grid (one JVP) and packed per cell as
+  [v_j, h m_j, v_j+1, h m_j+1], so each row costs one gather, combined with the cubic Hermite
+  basis: the error is O(h^4) times the fourth derivative, and the first derivative is continuous,
+  so gradients with respect to x stay smooth. Gradients with respect to fn's parameters flow
+  through the grid evaluation."""
+  step = (axis.hi - axis.lo) / (axis.n - 1)
+  grid = axis.lo + step * jnp.arange(axis.n, dtype=jnp.float32)
+  v, m = jax.jvp(fn, (grid,), (jnp.ones_like(grid),))
+  cells = jnp.concatenate([v[:-1], step * m[:-1], v[1:], step * m[1:]], -1)  # [n-1, 4H]
+  u = jnp.clip((x - axis.lo) / step, 0.0, axis.n - 1.0)
+  j = jnp.minimum(jnp.floor(u), axis.n - 2.0)
+  t = (u - j)[:, None]
+  t2, s = t * t, 1.0 - t
+  c = cells[j.astype(jnp.int32)].reshape(x.shape + (4, -1))
+  return ((1.0 + 2.0 * t) * s * s * c[:, 0] + t * s * s * c[:, 1] + t2 * (3.0 - 2.0 * t) * c[:, 2]
+          + t2 * (t - 1.0) * c[:, 3])
 
 
 def gather_standardized(src, nbr):

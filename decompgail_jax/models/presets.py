@@ -7,8 +7,11 @@ sources inside the radius (masked), so memory is O(A x T x K).
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import ml_collections
+
+from decompgail_jax.models.layers import TableAxis
 
 PRESETS = {
     # name: (hidden, heads, head_dim, map layers, agent blocks, pl2pl, pl2a, a2a radius (m), window tokens,
@@ -38,6 +41,10 @@ class ModelConfig:
   dropout: attention-probability and FFN dropout (BC 0.1; the paper fine-tunes with 0).
   hist_drop_prob: fraction of (agent, step) nodes dropped from the temporal graph in training.
   mlp_embed_width: inner width of the MLP embeddings (hard-coded 128 in the reference).
+  rel_table_points: grid points per input of the relative-pose (edge) Fourier embeddings, which are
+    then read by cubic Hermite interpolation (`layers.hermite_lookup`); 0 evaluates them exactly
+    per edge. Same parameters either way. Distances beyond the graph's radius are clamped (those
+    edges are masked anyway); temporal distances beyond temporal_max_dist metres are clamped.
   """
   name: str = "tiny"
   hidden_dim: int = 128
@@ -63,6 +70,21 @@ class ModelConfig:
   dropout: float = 0.1
   hist_drop_prob: float = 0.1
   mlp_embed_width: int = 128
+  rel_table_points: int = 1024
+  temporal_max_dist: float = 150.0
+
+  def rel_table(self, max_dist: float, steps: int = 0) -> tuple:
+    """The `FourierEmbedding.table` of a relative-pose embedding: [distance in [0, max_dist],
+    signed angle, heading difference] (+ the step difference -steps .. -1, exactly), or () for exact
+    per-edge evaluation (rel_table_points = 0)."""
+    n = self.rel_table_points
+    if n <= 0:
+      return ()
+    axes = (TableAxis(0.0, max_dist, n), TableAxis(-math.pi, math.pi, n), TableAxis(-math.pi, math.pi, n))
+    if steps:
+      w = max(steps, 2)
+      axes += (TableAxis(-float(w), -1.0, w),)
+    return axes
 
   @classmethod
   def from_config(cls, cfg) -> "ModelConfig":
