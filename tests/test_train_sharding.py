@@ -43,3 +43,33 @@ def test_per_device_batch_derivation():
   assert mesh_lib.per_device_batch(64, 2, 8) == 4   # 64 / (2 x 8)
   with pytest.raises(UserError, match="global_batch=12"):
     mesh_lib.per_device_batch(12, 1, 8)
+
+
+def test_host_init_state_is_deterministic_replicated_and_checked():
+  import pytest
+  cfg = toy.toy_bc_config()
+  task = toy.make_task(cfg, DataSpec(host_batch=8))
+  tx = optim.policy_optimizer(cfg.train)
+  shapes = jax.eval_shape(task.init_params, jax.random.key(0))
+
+  def host_init(seed):
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda a: rng.normal(size=a.shape).astype(a.dtype), shapes)
+
+  key = jax.random.key(3)
+  s8 = state_lib.create_train_state(task.init_params, tx, key, mesh_lib.make_mesh(jax.devices()), host_init=host_init)
+  s1 = state_lib.create_train_state(task.init_params, tx, key, mesh_lib.make_mesh(jax.devices()[:1]),
+                                    host_init=host_init)
+  other = state_lib.create_train_state(task.init_params, tx, jax.random.key(4), mesh_lib.make_mesh(jax.devices()[:1]),
+                                       host_init=host_init)
+  ref = state_lib.create_train_state(task.init_params, tx, key, mesh_lib.make_mesh(jax.devices()[:1]))
+  for a, b, c in zip(jax.tree.leaves(s8.params), jax.tree.leaves(s1.params), jax.tree.leaves(other.params)):
+    assert a.sharding.is_fully_replicated and len(a.sharding.device_set) == 8
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not np.array_equal(np.asarray(b), np.asarray(c))  # the seed comes from the key
+  # same loop key and optimizer-state layout as the jitted init
+  np.testing.assert_array_equal(jax.random.key_data(s1.key), jax.random.key_data(ref.key))
+  assert jax.tree.structure(s1.opt_state) == jax.tree.structure(ref.opt_state)
+  with pytest.raises(ValueError, match="host_init"):
+    state_lib.create_train_state(task.init_params, tx, key, mesh_lib.make_mesh(jax.devices()[:1]),
+                                 host_init=lambda seed: {"w": np.zeros((2,), np.float32)})

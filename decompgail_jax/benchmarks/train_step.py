@@ -64,7 +64,7 @@ def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, voc
   tx = optim.policy_optimizer(cfg.train)
   key = jax.random.key(0)
   abstract = state_lib.abstract_train_state(task.init_params, tx, key, mesh)
-  state = state_lib.create_train_state(task.init_params, tx, key, mesh)
+  state = state_lib.create_train_state(task.init_params, tx, key, mesh, host_init=task.host_init)
   step = bc.make_steps(task, tx, cfg.train, mesh, abstract).train
   data = mesh_lib.shard_batch(host, mesh)
   t0 = time.perf_counter()

@@ -264,7 +264,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: BC
     state = ckpt.restore(latest, abstract, vocab_hash=task.vocab_hash)
     _log.info("resumed from %s/%d", ckpt.directory, latest)
   else:
-    state = state_lib.create_train_state(task.init_params, tx, key, mesh)
+    state = state_lib.create_train_state(task.init_params, tx, key, mesh, host_init=task.host_init)
   micro = int(jax.device_get(state.step))
   if micro % accum:
     raise UserError(f"{ckpt.directory}: checkpoint at micro step {micro} is not a multiple of "

@@ -139,26 +139,32 @@ def score_stats(expert: gb.Scores, policy: gb.Scores) -> dict:
   return out
 
 
-def gail_iteration(state: GailState, batch, table: agent_tok.VocabTable, *, spec: GailSpec
-                   ) -> tuple[GailState, dict]:
-  """One fine-tuning iteration on a batch (loader `Batch`: scene [S, ...], mask [S])."""
+def iteration_keys(state_key, step):
+  """(rollout key, gradient-penalty key) of iteration `step`: fold_in(key, step), split."""
+  k_roll, k_gp = jax.random.split(jax.random.fold_in(state_key, step))
+  return k_roll, k_gp
+
+
+def collect(policy_params, batch, table: agent_tok.VocabTable, key, *, spec: GailSpec) -> gb.SceneData:
+  """Stage 1: rollouts of the current policy on the batch and the GAIL inputs of each scene."""
   model = SmartPolicy(spec.model)
-  disc = disc_lib.make_discriminator(spec.disc)
-  lc = spec.loss
-  key = jax.random.fold_in(state.key, state.step)
-  k_roll, k_gp = jax.random.split(key)
   scenes = batch.scene
-  ro = rollout_lib.rollout(state.policy_params, model, scenes, rollout_lib.scene_keys(k_roll, scenes.scenario_index),
+  ro = rollout_lib.rollout(policy_params, model, scenes, rollout_lib.scene_keys(key, scenes.scenario_index),
                            spec.rollout, table)
-  data = jax.vmap(lambda s, r, ok: gb.prepare_scene(state.policy_params, model, table, s, r, ok,
+  return jax.vmap(lambda s, r, ok: gb.prepare_scene(policy_params, model, table, s, r, ok,
                                                     spec.heading_threshold))(scenes, ro, batch.mask)
 
-  # Discriminator: one update.
-  (d_loss, d_aux), d_grads = jax.value_and_grad(gb.disc_loss, has_aux=True)(state.disc_params, disc, data, lc, k_gp)
-  d_updates, d_opt = disc_tx(spec).update(d_grads, state.disc_opt_state, state.disc_params)
-  disc_params = optax.apply_updates(state.disc_params, d_updates)
 
-  # Rewards (scores before the update) and GAE over the 16 decisions.
+def disc_update(disc_params, disc_opt_state, data: gb.SceneData, key, *, spec: GailSpec):
+  """Stages 2-3: one discriminator update; rewards from the scores before it, GAE.
+
+  Returns (disc_params, disc_opt_state, advantages, returns [S, R, A, D], metrics)."""
+  disc = disc_lib.make_discriminator(spec.disc)
+  lc = spec.loss
+  (d_loss, d_aux), d_grads = jax.value_and_grad(gb.disc_loss, has_aux=True)(disc_params, disc, data, lc, key)
+  d_updates, d_opt = disc_tx(spec).update(d_grads, disc_opt_state, disc_params)
+  disc_params = optax.apply_updates(disc_params, d_updates)
+
   r_agent, r_social = gb.rewards(d_aux["policy"], data.policy, lc)
   valid = data.valid_policy
   adv, ret = gae_lib.gae(r_social, data.old_value, jnp.zeros(valid.shape[:-1], jnp.float32), valid,
@@ -167,41 +173,114 @@ def gail_iteration(state: GailState, batch, table: agent_tok.VocabTable, *, spec
     adv = ppo.normalize_advantages(adv, valid)
   adv, ret = jax.lax.stop_gradient(adv), jax.lax.stop_gradient(ret)
 
-  # Policy: one PPO + value + BC update.
-  (p_loss, p_aux), p_grads = jax.value_and_grad(gb.policy_loss, has_aux=True)(
-      state.policy_params, model, data, adv, ret, lc, spec.rollout)
-  p_updates, p_opt = policy_tx(spec).update(p_grads, state.policy_opt_state, state.policy_params)
-  policy_params = optax.apply_updates(state.policy_params, p_updates)
-
   metrics = score_stats(d_aux["expert"], d_aux["policy"])
   r_mean, r_std = _mean_std(r_social, valid)
   metrics.update({
       "disc/loss": d_loss, "disc/bce": d_aux["bce"], "disc/gp": d_aux["gp"], "disc/grad_norm": optax.tree.norm(d_grads),
       "reward/mean": r_mean, "reward/std": r_std, "reward/agent_mean": ppo.masked_mean(r_agent, valid),
-      "ppo/clip_fraction": p_aux["clip_fraction"], "ppo/approx_kl": p_aux["approx_kl"],
-      "ppo/entropy": p_aux["entropy"], "ppo/value_loss": p_aux["value_loss"], "ppo/policy_loss": p_aux["policy_loss"],
-      "ppo/loss": p_loss, "ppo/grad_norm": optax.tree.norm(p_grads), "bc/loss": p_aux["bc_loss"],
-      "ppo/num_steps": jnp.sum(valid.astype(jnp.float32)),
   })
   for k in ("scene_loss", "inter_loss"):
     if k in d_aux:
       metrics[f"disc/{k}"] = d_aux[k]
+  return disc_params, d_opt, adv, ret, metrics
+
+
+def policy_update(policy_params, policy_opt_state, data: gb.SceneData, adv, ret, *, spec: GailSpec):
+  """Stage 4: one PPO + value + BC update of the policy. Returns (params, opt_state, metrics)."""
+  model = SmartPolicy(spec.model)
+  (p_loss, p_aux), p_grads = jax.value_and_grad(gb.policy_loss, has_aux=True)(
+      policy_params, model, data, adv, ret, spec.loss, spec.rollout)
+  p_updates, p_opt = policy_tx(spec).update(p_grads, policy_opt_state, policy_params)
+  policy_params = optax.apply_updates(policy_params, p_updates)
+  metrics = {
+      "ppo/clip_fraction": p_aux["clip_fraction"], "ppo/approx_kl": p_aux["approx_kl"],
+      "ppo/entropy": p_aux["entropy"], "ppo/value_loss": p_aux["value_loss"], "ppo/policy_loss": p_aux["policy_loss"],
+      "ppo/loss": p_loss, "ppo/grad_norm": optax.tree.norm(p_grads), "bc/loss": p_aux["bc_loss"],
+      "ppo/num_steps": jnp.sum(data.valid_policy.astype(jnp.float32)),
+  }
+  return policy_params, p_opt, metrics
+
+
+def gail_iteration(state: GailState, batch, table: agent_tok.VocabTable, *, spec: GailSpec
+                   ) -> tuple[GailState, dict]:
+  """One fine-tuning iteration on a batch (loader `Batch`: scene [S, ...], mask [S]): the four
+  stages in order, as one pure function (`make_iteration_fn` jits the stages separately)."""
+  k_roll, k_gp = iteration_keys(state.key, state.step)
+  data = collect(state.policy_params, batch, table, k_roll, spec=spec)
+  disc_params, d_opt, adv, ret, metrics = disc_update(state.disc_params, state.disc_opt_state, data, k_gp, spec=spec)
+  policy_params, p_opt, p_metrics = policy_update(state.policy_params, state.policy_opt_state, data, adv, ret,
+                                                  spec=spec)
   new_state = state.replace(step=state.step + 1, policy_params=policy_params, policy_opt_state=p_opt,
                             disc_params=disc_params, disc_opt_state=d_opt)
-  return new_state, metrics
+  return new_state, {**metrics, **p_metrics}
 
 
-@functools.lru_cache(maxsize=8)
-def make_iteration_fn(spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile: bool = False):
-  """`gail_iteration` jitted over the mesh: run(state, batch, table) -> (state, metrics).
+# Each stage is keyed by the settings it reads only, so fine-tunes that differ in the discriminator
+# alone (DecompGAIL, PS-GAIL with any K) share the compiled rollout and policy update.
+_DISC_ONLY = ("scene_realism", "interaction_realism", "interaction_weighting", "social_weighting", "w_alpha",
+              "w_beta", "lambda_alpha", "lambda_beta", "social_k", "social_radius", "gradient_penalty", "gp_weight",
+              "gamma", "gae_lambda", "normalize_advantages")
 
-  Batch sharded on 'data' (S a multiple of the mesh size), state and table replicated, state
-  donated. Cached per (spec, mesh, fast_compile), so runs in one process with equal settings
-  compile once. fast_compile: XLA backend optimisation level 0 (CPU: about half the compile
-  time, slower steps; for smoke runs and tests)."""
+
+def stage_specs(spec: GailSpec) -> tuple[GailSpec, GailSpec, GailSpec]:
+  """(collect, disc_update, policy_update) specs: `spec` with the fields a stage never reads reset
+  to one canonical value."""
+  canon_disc = disc_lib.DiscConfig()
+  canon_loss = GailLossConfig()
+  canon_opt = optim.OptimConfig()
+  loss_policy = dataclasses.replace(spec.loss, **{f: getattr(canon_loss, f) for f in _DISC_ONLY})
+  c = dataclasses.replace(spec, disc=canon_disc, loss=canon_loss, policy_optim=canon_opt, disc_optim=canon_opt)
+  d = dataclasses.replace(spec, model=ModelConfig(), rollout=RolloutConfig(), policy_optim=canon_opt,
+                          heading_threshold=1.5)
+  p = dataclasses.replace(spec, disc=canon_disc, loss=loss_policy, disc_optim=canon_opt, heading_threshold=1.5)
+  return c, d, p
+
+
+@functools.lru_cache(maxsize=16)
+def _stage_fn(stage: str, spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile: bool):
   rep, data = mesh_lib.replicated(mesh), mesh_lib.batch_sharded(mesh)
-  return jax.jit(functools.partial(gail_iteration, spec=spec), in_shardings=(rep, data, rep),
-                 out_shardings=(rep, rep), donate_argnums=0, compiler_options=FAST_COMPILE if fast_compile else None)
+  opts = FAST_COMPILE if fast_compile else None
+  if stage == "collect":
+    def fn(params, batch, table, key, step):
+      return collect(params, batch, table, iteration_keys(key, step)[0], spec=spec)
+    return jax.jit(fn, in_shardings=(rep, data, rep, rep, rep), out_shardings=data, compiler_options=opts)
+  if stage == "disc":
+    def fn(params, opt_state, d, key, step):
+      return disc_update(params, opt_state, d, iteration_keys(key, step)[1], spec=spec)
+    return jax.jit(fn, in_shardings=(rep, rep, data, rep, rep), out_shardings=(rep, rep, data, data, rep),
+                   donate_argnums=(0, 1), compiler_options=opts)
+  def fn(params, opt_state, d, adv, ret, step):
+    p, o, m = policy_update(params, opt_state, d, adv, ret, spec=spec)
+    return p, o, step + 1, m
+  return jax.jit(fn, in_shardings=(rep, rep, data, data, data, rep), out_shardings=(rep, rep, rep, rep),
+                 donate_argnums=(0, 1), compiler_options=opts)
+
+
+def make_iteration_fn(spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile: bool = False):
+  """`gail_iteration` over the mesh: run(state, batch, table) -> (state, metrics), as three jitted
+  stages (collect, discriminator update, policy update).
+
+  Batch sharded on 'data' (S a multiple of the mesh size), state and table replicated, the
+  state's params and optimizer states donated. Stages are cached per (their spec, mesh,
+  fast_compile), so runs in one process that share a stage's settings compile it once.
+  fast_compile: XLA backend optimisation level 0 (CPU: about half the compile time, slower
+  steps; for smoke runs and tests)."""
+  sc, sd, sp = stage_specs(spec)
+  f_collect = _stage_fn("collect", sc, mesh, fast_compile)
+  f_disc = _stage_fn("disc", sd, mesh, fast_compile)
+  f_policy = _stage_fn("policy", sp, mesh, fast_compile)
+
+  def run(state: GailState, batch, table):
+    data = f_collect(state.policy_params, batch, table, state.key, state.step)
+    disc_params, d_opt, adv, ret, metrics = f_disc(state.disc_params, state.disc_opt_state, data, state.key,
+                                                   state.step)
+    policy_params, p_opt, step, p_metrics = f_policy(state.policy_params, state.policy_opt_state, data, adv, ret,
+                                                     state.step)
+    new = state.replace(step=step, policy_params=policy_params, policy_opt_state=p_opt, disc_params=disc_params,
+                        disc_opt_state=d_opt)
+    return new, {**metrics, **p_metrics}
+
+  return run
 
 
 # ----------------------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ import numpy as np
 
 from decompgail_jax.data import scene as scene_lib
 from decompgail_jax.errors import UserError
+from decompgail_jax.models.layers import numpy_init
 from decompgail_jax.train.task import BCTask, DataSpec, TokenPredictions
 
 
@@ -121,5 +122,8 @@ def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
       it = iter(loader(tcfg.eval_cache, False))
       return itertools.islice(it, limit) if limit > 0 else it
 
-  return BCTask(init_params=init_params, predict=predict, train_batches=train_batches, eval_batches=eval_batches,
+  def host_init(seed) -> Any:  # the reference init drawn with numpy (layers.numpy_init)
+    return numpy_init(jax.eval_shape(init_params, jax.random.key(0)), seed)
+
+  return BCTask(init_params=init_params, host_init=host_init, predict=predict, train_batches=train_batches, eval_batches=eval_batches,
                 vocab_hash=vocab.content_hash, extras={"model": model, "vocab": vocab, "table": table})

@@ -6,6 +6,7 @@ from typing import Any, Callable
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jax.sharding import Mesh
 
@@ -50,11 +51,29 @@ def abstract_train_state(params_init: Callable[[jax.Array], Any], tx: optax.Grad
 
 
 def create_train_state(params_init: Callable[[jax.Array], Any], tx: optax.GradientTransformation,
-                       key: jax.Array, mesh: Mesh) -> TrainState:
-  """Initialises the state on device with `jit(init, out_shardings=...)` (no host copy of params).
+                       key: jax.Array, mesh: Mesh, host_init: Callable[[int], Any] | None = None) -> TrainState:
+  """Initialises the state on device (no host copy of params).
 
-  The same `key` on every host gives the same params everywhere.
+  Without `host_init`: `jit(init, out_shardings=...)`. With it, `host_init(seed)` draws the params
+  with numpy from a seed derived from `key` (a jitted random init compiles random-number kernels
+  for tens of seconds on CPU); they are placed with the replicated sharding and only the optimizer
+  init is jitted. The loop key is the same either way. The same `key` on every host gives the
+  same params everywhere.
   """
   abstract = jax.eval_shape(lambda k: init_train_state(params_init, tx, k), key)
-  init = jax.jit(lambda k: init_train_state(params_init, tx, k), out_shardings=state_shardings(abstract, mesh))
-  return init(key)
+  shardings = state_shardings(abstract, mesh)
+  if host_init is None:
+    init = jax.jit(lambda k: init_train_state(params_init, tx, k), out_shardings=shardings)
+    return init(key)
+  init_key, loop_key = jax.random.split(key)
+  seed = [int(x) for x in np.asarray(jax.random.key_data(init_key)).ravel()]
+  params = host_init(seed)
+  want = jax.tree.map(lambda a: (a.shape, a.dtype), abstract.params)
+  got = jax.tree.map(lambda a: (tuple(np.shape(a)), jnp.asarray(a).dtype), params)
+  if jax.tree.structure(want) != jax.tree.structure(got) or jax.tree.leaves(want) != jax.tree.leaves(got):
+    raise ValueError("host_init: params differ in structure, shape or dtype from params_init's")
+  params = jax.tree.map(lambda x, s: jax.make_array_from_callback(np.shape(x), s, lambda i, x=x: np.asarray(x)[i]),
+                        params, shardings.params)
+  make = jax.jit(lambda p, k: TrainState(step=jnp.zeros((), jnp.int32), params=p, opt_state=tx.init(p), key=k),
+                 out_shardings=shardings)
+  return make(params, loop_key)
