@@ -54,8 +54,9 @@ def get_config(arg=None):
       "PS-GAIL (5)": "configs/ps_gail.py:k5",
   })
   c.gail_batch = 4
-  # XLA optimisation level 0 for the iteration: on CPU it halves compile time for a small runtime cost.
-  c.gail_overrides = ["gail.fast_compile=True"]
+  # Optimised XLA for the iteration: at level 0 (gail.fast_compile) its three stages compile in 118 s
+  # instead of 152 s but an iteration of the quick study runs 47 s instead of 35 s, a loss from 3 iterations on.
+  c.gail_overrides = []
   c.gail_iterations = 3 if quick else 20
   c.gail_eval_every = 3 if quick else 5  # 0: no meta-metric during fine-tuning (Figure 3's right panel empty)
   c.gail_eval_scenes = 2 if quick else 4

@@ -100,18 +100,20 @@ def test_hermite_lookup_exact_on_integers_and_accurate_for_smooth_functions():
   fn = lambda x: jnp.stack([jnp.sin(3.0 * x), x ** 3 - x, jnp.exp(-x * x)], -1)
   # integer inputs on a unit-spaced grid come back exactly (Hermite weights exactly 1 and 0)
   ints = jnp.arange(-6.0, 0.0)
-  np.testing.assert_array_equal(hermite_lookup(TableAxis(-6.0, -1.0, 6), fn, ints), fn(ints))
+  np.testing.assert_array_equal(jax.jit(hermite_lookup, static_argnums=(0, 1))(TableAxis(-6.0, -1.0, 6), fn, ints),
+                                fn(ints))
   # smooth function, fine grid: O(h^4) error; outside the axis the input is clamped
   x = jax.random.uniform(jax.random.PRNGKey(0), (500,), minval=-2.0, maxval=2.0)
   axis = TableAxis(-2.0, 2.0, 257)
-  err = np.abs(np.asarray(hermite_lookup(axis, fn, x) - fn(x))).max()
+  lookup = jax.jit(hermite_lookup, static_argnums=(0, 1))  # one compile per grid, not one per op
+  err = np.abs(np.asarray(lookup(axis, fn, x) - fn(x))).max()
   assert err < 1e-6, err
-  coarse = np.abs(np.asarray(hermite_lookup(TableAxis(-2.0, 2.0, 17), fn, x) - fn(x))).max()
+  coarse = np.abs(np.asarray(lookup(TableAxis(-2.0, 2.0, 17), fn, x) - fn(x))).max()
   assert 1e-5 < coarse < 1e-2, coarse  # the error really depends on the grid
-  np.testing.assert_allclose(hermite_lookup(axis, fn, jnp.array([5.0, -9.0])), fn(jnp.array([2.0, -2.0])),
+  np.testing.assert_allclose(lookup(axis, fn, jnp.array([5.0, -9.0])), fn(jnp.array([2.0, -2.0])),
                              atol=1e-6)
   # derivative with respect to x is continuous and close to fn's
-  d = jax.vmap(jax.grad(lambda t: hermite_lookup(axis, fn, t[None])[0, 0]))(x)
+  d = jax.jit(jax.vmap(jax.grad(lambda t: hermite_lookup(axis, fn, t[None])[0, 0])))(x)
   np.testing.assert_allclose(d, 3.0 * jnp.cos(3.0 * x), atol=2e-3)
 
 
@@ -127,19 +129,19 @@ def test_fourier_embedding_table_matches_exact_values_and_gradients():
   x = jnp.stack([jax.random.uniform(k1, (300,), maxval=50.0),
                  jax.random.uniform(k2, (300,), minval=-math.pi, maxval=math.pi),
                  jax.random.randint(k3, (300,), -6, 0).astype(jnp.float32)], -1)
-  params = exact.init(jax.random.PRNGKey(2), x)
-  assert jax.tree.structure(params) == jax.tree.structure(tabled.init(jax.random.PRNGKey(2), x))
+  params = jax.jit(exact.init)(jax.random.PRNGKey(2), x)
+  assert jax.tree.structure(params) == jax.tree.structure(jax.eval_shape(tabled.init, jax.random.PRNGKey(2), x))
   # frequencies at the scale BC training reaches (|f| up to ~0.06, init std 0.02), so the embedding is nonlinear
   params = jax.tree_util.tree_map_with_path(
       lambda p, v: v * 3.0 if "freqs" in jax.tree_util.keystr(p) else v, params)
-  ye, yt = exact.apply(params, x), tabled.apply(params, x)
+  ye, yt = jax.jit(exact.apply)(params, x), jax.jit(tabled.apply)(params, x)
   scale = float(jnp.abs(ye).max())
   assert float(jnp.abs(ye - yt).max()) < 1e-3 * scale
   loss = lambda m: (lambda p: jnp.sum(jnp.tanh(m.apply(p, x))))
-  ge, gt = jax.grad(loss(exact))(params), jax.grad(loss(tabled))(params)
+  ge, gt = jax.jit(jax.grad(loss(exact)))(params), jax.jit(jax.grad(loss(tabled)))(params)
   for a, b in zip(jax.tree.leaves(ge), jax.tree.leaves(gt)):
     assert np.all(np.isfinite(b))
     # weights before the ReLU see ~0.3% errors: grid rows near a kink fall on its other side
     np.testing.assert_allclose(b, a, atol=1e-2 * float(jnp.abs(a).max()), rtol=0)
   with pytest.raises(ValueError, match="2 table axes for 3 inputs"):
-    FourierEmbedding(hidden=8, num_inputs=3, table=table[:2]).init(jax.random.PRNGKey(0), x)
+    jax.eval_shape(FourierEmbedding(hidden=8, num_inputs=3, table=table[:2]).init, jax.random.PRNGKey(0), x)
