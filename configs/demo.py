@@ -54,8 +54,8 @@ def get_config(arg=None):
       "PS-GAIL (5)": "configs/ps_gail.py:k5",
   })
   c.gail_batch = 4
-  # Optimised XLA for the iteration: at level 0 (gail.fast_compile) its three stages compile in 118 s
-  # instead of 152 s but an iteration of the quick study runs 47 s instead of 35 s, a loss from 3 iterations on.
+  # Optimised XLA for the iteration: level 0 (gail.fast_compile) compiles its three stages somewhat
+  # faster but makes every iteration slower, a net loss on 2 CPU cores after a few iterations.
   c.gail_overrides = []
   c.gail_iterations = 3 if quick else 20
   c.gail_eval_every = 3 if quick else 5  # 0: no meta-metric during fine-tuning (Figure 3's right panel empty)
