@@ -103,7 +103,7 @@ def test_hermite_lookup_exact_on_integers_and_accurate_for_smooth_functions():
   np.testing.assert_array_equal(jax.jit(hermite_lookup, static_argnums=(0, 1))(TableAxis(-6.0, -1.0, 6), fn, ints),
                                 fn(ints))
   # smooth function, fine grid: O(h^4) error; outside the axis the input is clamped
-  x = jax.random.uniform(jax.random.PRNGKey(0), (500,), minval=-2.0, maxval=2.0)
+  x = jax.random.uniform(jax.random.key(0), (500,), minval=-2.0, maxval=2.0)
   axis = TableAxis(-2.0, 2.0, 257)
   lookup = jax.jit(hermite_lookup, static_argnums=(0, 1))  # one compile per grid, not one per op
   err = np.abs(np.asarray(lookup(axis, fn, x) - fn(x))).max()
@@ -125,12 +125,12 @@ def test_fourier_embedding_table_matches_exact_values_and_gradients():
   table = (TableAxis(0.0, 50.0, n), TableAxis(-math.pi, math.pi, n), TableAxis(-6.0, -1.0, 6))
   exact = FourierEmbedding(hidden=32, num_inputs=3, num_freq=16)
   tabled = FourierEmbedding(hidden=32, num_inputs=3, num_freq=16, table=table)
-  k1, k2, k3 = jax.random.split(jax.random.PRNGKey(1), 3)
+  k1, k2, k3 = jax.random.split(jax.random.key(1), 3)
   x = jnp.stack([jax.random.uniform(k1, (300,), maxval=50.0),
                  jax.random.uniform(k2, (300,), minval=-math.pi, maxval=math.pi),
                  jax.random.randint(k3, (300,), -6, 0).astype(jnp.float32)], -1)
-  params = jax.jit(exact.init)(jax.random.PRNGKey(2), x)
-  assert jax.tree.structure(params) == jax.tree.structure(jax.eval_shape(tabled.init, jax.random.PRNGKey(2), x))
+  params = jax.jit(exact.init)(jax.random.key(2), x)
+  assert jax.tree.structure(params) == jax.tree.structure(jax.eval_shape(tabled.init, jax.random.key(2), x))
   # frequencies at the scale BC training reaches (|f| up to ~0.06, init std 0.02), so the embedding is nonlinear
   params = jax.tree_util.tree_map_with_path(
       lambda p, v: v * 3.0 if "freqs" in jax.tree_util.keystr(p) else v, params)
@@ -144,4 +144,4 @@ def test_fourier_embedding_table_matches_exact_values_and_gradients():
     # weights before the ReLU see ~0.3% errors: grid rows near a kink fall on its other side
     np.testing.assert_allclose(b, a, atol=1e-2 * float(jnp.abs(a).max()), rtol=0)
   with pytest.raises(ValueError, match="2 table axes for 3 inputs"):
-    jax.eval_shape(FourierEmbedding(hidden=8, num_inputs=3, table=table[:2]).init, jax.random.PRNGKey(0), x)
+    jax.eval_shape(FourierEmbedding(hidden=8, num_inputs=3, table=table[:2]).init, jax.random.key(0), x)
