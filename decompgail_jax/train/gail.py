@@ -1,4 +1,4 @@
-"""DecompGAIL / PS-GAIL fine-tuning: the train state, the ONE jitted iteration and the loop.
+"""DecompGAIL / PS-GAIL fine-tuning: the train state, the iteration (three jitted stages) and the loop.
 
 One iteration (paper Algorithm 1, Table 3: fresh rollouts every step, one update each):
   1. rollouts of the current policy (the rollout engine, full softmax at temperature 1),
@@ -7,7 +7,8 @@ One iteration (paper Algorithm 1, Table 3: fresh rollouts every step, one update
      social rewards, GAE over the 16 decisions,
   4. one PPO + value + BC update of the policy (AdamW lr 5e-5, wd 0.01; the map encoder frozen
      by optax masking unless `gail.unfreeze_map`).
-It is jitted over a ('data',) mesh: scene batch sharded, state replicated and donated.
+Stages 1 / 2-3 / 4 are jitted separately over a ('data',) mesh (`make_iteration_fn`): scene
+batch sharded, state replicated, params and optimizer states donated.
 
 `train_and_evaluate(config, workdir, init)` restores a BC checkpoint (`init`, a bin/train_bc
 workdir) to start, or resumes from the newest checkpoint in `workdir` exactly: the state holds
