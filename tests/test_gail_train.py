@@ -154,3 +154,19 @@ def test_research_snippet(world):
   assert ((S > 0) & (S < 1))[valid].all() and (r[valid] > 0).all() and (r[~valid] == 0).all()
   # r = -log(1 - S) - sum_j w_ij log(1 - I_ij) >= -log(1 - S)
   assert (r[valid] >= -np.log1p(-S[valid]) - 1e-5).all()
+
+
+def test_stage_specs_share_what_methods_share():
+  """DecompGAIL and PS-GAIL (any K) share the compiled rollout and policy update; a setting a stage
+  reads changes that stage's key only."""
+  specs = {v: gail.GailSpec.from_config(load_config(os.path.join(ROOT, f), ov))
+           for v, f, ov in (("decomp", "configs/decompgail.py:x", []), ("ps5", "configs/ps_gail.py:x,k5", []),
+                            ("clip", "configs/decompgail.py:x", ["gail.clip=0.3"]),
+                            ("social", "configs/decompgail.py:x", ["gail.social_weighting=none"]))}
+  c, d, p = gail.stage_specs(specs["decomp"])
+  c5, d5, p5 = gail.stage_specs(specs["ps5"])
+  assert c == c5 and p == p5 and d != d5
+  cc, dc, pc = gail.stage_specs(specs["clip"])
+  assert cc == c and dc == d and pc != p
+  cs, ds, ps = gail.stage_specs(specs["social"])
+  assert cs == c and ps == p and ds != d

@@ -230,8 +230,9 @@ def stage_specs(spec: GailSpec) -> tuple[GailSpec, GailSpec, GailSpec]:
   canon_loss = GailLossConfig()
   canon_opt = optim.OptimConfig()
   loss_policy = dataclasses.replace(spec.loss, **{f: getattr(canon_loss, f) for f in _DISC_ONLY})
+  loss_disc = dataclasses.replace(canon_loss, **{f: getattr(spec.loss, f) for f in _DISC_ONLY})
   c = dataclasses.replace(spec, disc=canon_disc, loss=canon_loss, policy_optim=canon_opt, disc_optim=canon_opt)
-  d = dataclasses.replace(spec, model=ModelConfig(), rollout=RolloutConfig(), policy_optim=canon_opt,
+  d = dataclasses.replace(spec, model=ModelConfig(), rollout=RolloutConfig(), loss=loss_disc, policy_optim=canon_opt,
                           heading_threshold=1.5)
   p = dataclasses.replace(spec, disc=canon_disc, loss=loss_policy, disc_optim=canon_opt, heading_threshold=1.5)
   return c, d, p
