@@ -50,9 +50,8 @@ def test_host_init_state_is_deterministic_replicated_and_checked():
   cfg = toy.toy_bc_config()
   task = toy.make_task(cfg, DataSpec(host_batch=8))
   tx = optim.policy_optimizer(cfg.train)
-  shapes = jax.eval_shape(task.init_params, jax.random.key(0))
 
-  def host_init(seed):
+  def host_init(shapes, seed):
     rng = np.random.default_rng(seed)
     return jax.tree.map(lambda a: rng.normal(size=a.shape).astype(a.dtype), shapes)
 
@@ -72,4 +71,4 @@ def test_host_init_state_is_deterministic_replicated_and_checked():
   assert jax.tree.structure(s1.opt_state) == jax.tree.structure(ref.opt_state)
   with pytest.raises(ValueError, match="host_init"):
     state_lib.create_train_state(task.init_params, tx, key, mesh_lib.make_mesh(jax.devices()[:1]),
-                                 host_init=lambda seed: {"w": np.zeros((2,), np.float32)})
+                                 host_init=lambda shapes, seed: {"w": np.zeros((2,), np.float32)})

@@ -122,8 +122,5 @@ def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
       it = iter(loader(tcfg.eval_cache, False))
       return itertools.islice(it, limit) if limit > 0 else it
 
-  def host_init(seed) -> Any:  # the reference init drawn with numpy (layers.numpy_init)
-    return numpy_init(jax.eval_shape(init_params, jax.random.key(0)), seed)
-
-  return BCTask(init_params=init_params, host_init=host_init, predict=predict, train_batches=train_batches, eval_batches=eval_batches,
+  return BCTask(init_params=init_params, host_init=numpy_init, predict=predict, train_batches=train_batches, eval_batches=eval_batches,
                 vocab_hash=vocab.content_hash, extras={"model": model, "vocab": vocab, "table": table})

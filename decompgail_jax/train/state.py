@@ -32,7 +32,11 @@ def init_train_state(params_init: Callable[[jax.Array], Any], tx: optax.Gradient
                      key: jax.Array) -> TrainState:
   """Pure init: `params_init(init_key)`, `tx.init(params)`, step 0 and the loop key."""
   init_key, loop_key = jax.random.split(key)
-  params = params_init(init_key)
+  return state_from_params(params_init(init_key), tx, loop_key)
+
+
+def state_from_params(params: Any, tx: optax.GradientTransformation, loop_key: jax.Array) -> TrainState:
+  """Pure: step 0, `tx.init(params)` and the loop key around given params."""
   return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), key=loop_key)
 
 
@@ -51,14 +55,14 @@ def abstract_train_state(params_init: Callable[[jax.Array], Any], tx: optax.Grad
 
 
 def create_train_state(params_init: Callable[[jax.Array], Any], tx: optax.GradientTransformation,
-                       key: jax.Array, mesh: Mesh, host_init: Callable[[int], Any] | None = None) -> TrainState:
+                       key: jax.Array, mesh: Mesh, host_init: Callable[[Any, Any], Any] | None = None) -> TrainState:
   """Initialises the state on device (no host copy of params).
 
-  Without `host_init`: `jit(init, out_shardings=...)`. With it, `host_init(seed)` draws the params
-  with numpy from a seed derived from `key` (a jitted random init compiles random-number kernels
-  for tens of seconds on CPU); they are placed with the replicated sharding and only the optimizer
-  init is jitted. The loop key is the same either way. The same `key` on every host gives the
-  same params everywhere.
+  Without `host_init`: `jit(init, out_shardings=...)`. With it, `host_init(shapes, seed)` draws
+  params of `params_init`'s shapes with numpy from a seed derived from `key` (a jitted random init
+  compiles random-number kernels for tens of seconds on CPU; `layers.numpy_init` is one); they are
+  placed with the replicated sharding and only the optimizer init is jitted. The loop key is the
+  same either way. The same `key` on every host gives the same params everywhere.
   """
   abstract = jax.eval_shape(lambda k: init_train_state(params_init, tx, k), key)
   shardings = state_shardings(abstract, mesh)
@@ -67,13 +71,11 @@ def create_train_state(params_init: Callable[[jax.Array], Any], tx: optax.Gradie
     return init(key)
   init_key, loop_key = jax.random.split(key)
   seed = [int(x) for x in np.asarray(jax.random.key_data(init_key)).ravel()]
-  params = host_init(seed)
+  params = host_init(abstract.params, seed)
   want = jax.tree.map(lambda a: (a.shape, a.dtype), abstract.params)
-  got = jax.tree.map(lambda a: (tuple(np.shape(a)), jnp.asarray(a).dtype), params)
+  got = jax.tree.map(lambda a: (tuple(np.shape(a)), np.result_type(a)), params)
   if jax.tree.structure(want) != jax.tree.structure(got) or jax.tree.leaves(want) != jax.tree.leaves(got):
     raise ValueError("host_init: params differ in structure, shape or dtype from params_init's")
   params = jax.tree.map(lambda x, s: jax.make_array_from_callback(np.shape(x), s, lambda i, x=x: np.asarray(x)[i]),
                         params, shardings.params)
-  make = jax.jit(lambda p, k: TrainState(step=jnp.zeros((), jnp.int32), params=p, opt_state=tx.init(p), key=k),
-                 out_shardings=shardings)
-  return make(params, loop_key)
+  return jax.jit(lambda p, k: state_from_params(p, tx, k), out_shardings=shardings)(params, loop_key)

@@ -58,8 +58,8 @@ class BCTask:
   eval_batches() -> iterable or None    host-local validation batches, the same every call.
   vocab_hash: str                       hash of the motion vocabulary, stored in checkpoints.
   extras: dict                          anything model-specific (e.g. the Linen module).
-  host_init(seed) -> params or None     the same tree drawn with numpy (state.create_train_state):
-                                        no jitted random init to compile.
+  host_init(shapes, seed) -> params     or None: params of init_params' shapes drawn with numpy
+                                        (state.create_train_state): no jitted random init to compile.
   """
   init_params: Callable[[jax.Array], Any]
   predict: Callable[[Any, Any, jax.Array | None], TokenPredictions]
@@ -67,7 +67,7 @@ class BCTask:
   eval_batches: Callable[[], Iterable[Any]] | None = None
   vocab_hash: str = ""
   extras: dict = dataclasses.field(default_factory=dict)
-  host_init: Callable[[Any], Any] | None = None
+  host_init: Callable[[Any, Any], Any] | None = None
 
 
 def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
