@@ -229,12 +229,14 @@ def stage_specs(spec: GailSpec) -> tuple[GailSpec, GailSpec, GailSpec]:
   canon_disc = disc_lib.DiscConfig()
   canon_loss = GailLossConfig()
   canon_opt = optim.OptimConfig()
+  canon_heading = GailSpec.__dataclass_fields__["heading_threshold"].default
   loss_policy = dataclasses.replace(spec.loss, **{f: getattr(canon_loss, f) for f in _DISC_ONLY})
   loss_disc = dataclasses.replace(canon_loss, **{f: getattr(spec.loss, f) for f in _DISC_ONLY})
   c = dataclasses.replace(spec, disc=canon_disc, loss=canon_loss, policy_optim=canon_opt, disc_optim=canon_opt)
   d = dataclasses.replace(spec, model=ModelConfig(), rollout=RolloutConfig(), loss=loss_disc, policy_optim=canon_opt,
-                          heading_threshold=1.5)
-  p = dataclasses.replace(spec, disc=canon_disc, loss=loss_policy, disc_optim=canon_opt, heading_threshold=1.5)
+                          heading_threshold=canon_heading)
+  p = dataclasses.replace(spec, disc=canon_disc, loss=loss_policy, disc_optim=canon_opt,
+                          heading_threshold=canon_heading)
   return c, d, p
 
 
