@@ -37,15 +37,20 @@ def get_config(arg=None):
   # Overrides of the policy (config.model) for BC and every fine-tune alike, so the BC checkpoint restores.
   c.model_overrides = []
   # Evaluation: scenes of the validation split and rollouts per scene (WOSAC: 32).
-  c.eval_scenes = 4 if quick else 16
+  c.eval_scenes = 2 if quick else 16
   c.num_rollouts = 32
-  c.rollout_batch = 4
+  c.rollout_batch = 2 if quick else 4
   # XLA optimisation level 0 for the demo's own rollouts (evaluation and figures): faster compiles.
   c.fast_compile = False
+  # Threads compiling the evaluation rollouts, the fine-tunes' stages and the figures' program in the
+  # background while the study runs; 0: off, -1: 1 when JAX runs on an accelerator (whose host cores
+  # idle while it trains), else 0. On 2 CPU cores the study's own programs keep both cores busy and
+  # the background slowed BC as much as it saved later (README).
+  c.compile_ahead = -1
   # BC pretraining of the nano preset; bc_eval: a validation loss at the last update.
-  c.bc_steps = 20 if quick else 150
+  c.bc_steps = 10 if quick else 150
   c.bc_batch = 4
-  c.bc_eval = True
+  c.bc_eval = not quick  # the report does not read it; --quick saves its compile
   c.bc_overrides = []  # more overrides of configs/bc_nano.py (its train section)
   # Fine-tunes: method name -> config file spec (relative to the repository root).
   c.methods = ml_collections.ConfigDict({
@@ -53,14 +58,16 @@ def get_config(arg=None):
       "PS-GAIL (all)": "configs/ps_gail.py:all",
       "PS-GAIL (5)": "configs/ps_gail.py:k5",
   })
-  c.gail_batch = 4
+  c.gail_batch = 2 if quick else 4
   # Optimised XLA for the iteration: level 0 (gail.fast_compile) compiles its three stages somewhat
   # faster but makes every iteration slower, a net loss on 2 CPU cores after a few iterations.
   c.gail_overrides = []
-  c.gail_iterations = 3 if quick else 20
-  c.gail_eval_every = 3 if quick else 5  # 0: no meta-metric during fine-tuning (Figure 3's right panel empty)
+  c.gail_iterations = 2 if quick else 20
+  # 0: no meta-metric during fine-tuning (Figure 3's right panel empty; --quick: its 2 iterations would
+  # give one point, for another rollout and metrics compile)
+  c.gail_eval_every = 0 if quick else 5
   c.gail_eval_scenes = 2 if quick else 4
-  c.figure_scenes = 2
+  c.figure_scenes = 1 if quick else 2
   if arg == "smoke":
     c.workdir = "runs/demo_smoke"
     c.splits = ml_collections.ConfigDict({
@@ -77,6 +84,7 @@ def get_config(arg=None):
     c.num_rollouts = 2
     c.rollout_batch = 2
     c.fast_compile = True
+    c.compile_ahead = 1  # tests/test_demo_pipeline.py checks what it compiles
     c.bc_steps = 2
     c.bc_batch = 2
     c.bc_eval = False

@@ -29,8 +29,14 @@ SECTIONS = ["## Settings", "## Realism on the synthetic validation split (paper 
             "## Scene and interaction realism around the ego (paper Figures 6-7 layout)",
             "## What the numbers support", "## Time on this machine"]
 # Runs the CLI as bin/demo does, and fails if anything imported TensorFlow.
-DRIVER = """import sys
+# Every XLA compile is printed as "compiled: <jit name> in <thread>" (compile_ahead's test below).
+DRIVER = """import sys, threading
+import jax
 from decompgail_jax.cli import demo
+def seen(event, duration, fun_name=None, **kw):
+  if event == "/jax/core/compile/backend_compile_duration":
+    print(f"compiled: {fun_name} in {threading.current_thread().name}", file=sys.stderr, flush=True)
+jax.monitoring.register_event_duration_secs_listener(seen)
 try:
   demo.run(demo.main, sys.argv[1:])
 finally:
@@ -86,6 +92,20 @@ def _table(text: str) -> dict[str, list[str]]:
       cells = [c.strip() for c in line.strip().strip("|").split("|")]
       rows[cells[0]] = cells[1:]
   return rows
+
+
+AHEAD = {"jit(rollout_program)": 1, "jit(collect_stage)": 1, "jit(policy_stage)": 1, "jit(disc_stage)": 3,
+         "jit(score)": 1}
+
+
+def test_programs_compiled_ahead_compile_once_in_the_background(demo):
+  # configs/demo.py: compile_ahead. The evaluations' rollouts, the fine-tunes' stages (collect and
+  # policy shared by the three methods, a discriminator each) and the figures' program compile in
+  # the background thread only: their first calls in the study find them compiled.
+  seen = re.findall(r"compiled: (\S+) in (\S+)$", demo["first"], re.M)  # after any progress bar
+  for name, count in AHEAD.items():
+    threads = [t for n, t in seen if n == name]
+    assert len(threads) == count and all(t.startswith("compile-ahead") for t in threads), (name, threads)
 
 
 def test_report_has_every_section(demo):

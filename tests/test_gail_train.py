@@ -65,11 +65,34 @@ def world(tmp_path_factory):
   return dict(root=root, spec_arg=spec_arg, config=config, bc=str(bc_dir), params=params, vocab=vocab)
 
 
+STAGES = ("jit(collect_stage)", "jit(disc_stage)", "jit(policy_stage)")
+
+
+@pytest.fixture
+def stage_compiles():
+  """Backend compiles of the three GAIL stages while the test runs: a list of jit names."""
+  seen, on = [], [True]
+
+  def listener(event, duration, fun_name=None, **kw):
+    if on[0] and event == "/jax/core/compile/backend_compile_duration" and fun_name in STAGES:
+      seen.append(fun_name)
+
+  jax.monitoring.register_event_duration_secs_listener(listener)
+  yield seen
+  on[0] = False  # jax.monitoring has no public unregister
+
+
 @pytest.mark.slow
-def test_bin_train_gail_writes_the_documented_keys(world, tmp_path):
+def test_bin_train_gail_writes_the_documented_keys(world, tmp_path, stage_compiles):
+  # gail.precompile from the config alone (no data, no checkpoint: abstract inputs) leaves the run
+  # nothing to compile, so the demo can compile a fine-tune's stages while BC trains.
+  secs = gail.precompile(world["config"])
+  assert sorted(secs) == ["collect", "disc", "policy"]
+  assert sorted(stage_compiles) == sorted(STAGES)  # first in this module: each compiled here, once
   wd = tmp_path / "gail"
   rc = cli.main(["--config", world["spec_arg"], "--init", world["bc"], "--workdir", str(wd)])
   assert rc == 0
+  assert sorted(stage_compiles) == sorted(STAGES), "the run compiled a stage again"
   rows = metrics_log.read_jsonl(str(wd / "metrics.jsonl"))
   train = [r for r in rows if "disc/loss" in r]
   evals = [r for r in rows if "eval/metametric" in r]

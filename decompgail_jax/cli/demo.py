@@ -28,7 +28,6 @@ def main(argv) -> int:
   a = p.parse_args(argv)
   from decompgail_jax.configlib import load_config
   from decompgail_jax.demo import pipeline as pl
-  from decompgail_jax.demo import report
   from decompgail_jax.errors import UserError
 
   cfg = load_config(f"{a.config}:quick" if a.quick else a.config, a.overrides)
@@ -51,6 +50,29 @@ def main(argv) -> int:
   paths = timed("synthetic data", pl.ensure_data, cfg)
   bc_cfg = pl.bc_config(cfg)
   caches = timed("preprocess", pl.ensure_caches, cfg, bc_cfg.data)
+  # From here on the study runs one XLA program at a time; a background can compile the next ones.
+  workers = int(cfg.compile_ahead)
+  if workers < -1:
+    raise UserError(f"compile_ahead={cfg.compile_ahead}: must be >= -1 (threads; 0 = off, -1 = auto)")
+  if workers == -1:
+    import jax
+    workers = 0 if jax.default_backend() == "cpu" else 1
+  ahead = pl.compile_ahead(cfg, bc_cfg, seeds[0], workers) if workers > 0 else None
+  try:
+    return _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all)
+  finally:
+    if ahead is not None:
+      ahead.close()
+
+
+def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all) -> int:
+  from decompgail_jax.demo import pipeline as pl
+  from decompgail_jax.demo import report
+
+  def wait(name):
+    if ahead is not None:
+      ahead.wait(name)
+
   scenes, ids = pl.load_eval_scenes(caches["val"], int(cfg.eval_scenes))
   eval_dir = os.path.join(cfg.workdir, "eval")
 
@@ -78,6 +100,7 @@ def main(argv) -> int:
       from decompgail_jax.models.presets import ModelConfig
       from decompgail_jax.tokens import agent as agent_tok
       from decompgail_jax.train.smart_task import load_vocabulary
+      wait("policy rollouts")
       model = SmartPolicy(ModelConfig.from_config(bc_cfg.model))
       table = agent_tok.vocab_table(load_vocabulary(bc_cfg.tokens))
       return pl.policy_rollouts(model, params_fn(), table, scenes, int(cfg.num_rollouts), int(cfg.seed) + 17,
@@ -90,11 +113,15 @@ def main(argv) -> int:
 
   bc_eval = policy_eval("bc", bc_params, {"bc_updates": int(cfg.bc_steps)})
 
+  def fine_tune(name, spec, seed):
+    wait(f"fine-tune {name}")
+    return pl.train_gail(cfg, name, spec, seed, bc_dir)
+
   runs, logs, last_dirs = {}, {}, {}
   for name, spec in cfg.methods.items():
     runs[name] = []
     for seed in seeds:
-      wd, params = timed(f"fine-tune {name}", pl.train_gail, cfg, name, spec, seed, bc_dir)
+      wd, params = timed(f"fine-tune {name}", fine_tune, name, spec, seed)
       last_dirs.setdefault(name, wd)
       runs[name].append(policy_eval(f"{pl.run_slug(name)}_seed{seed}", lambda p=params: p,
                                     {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)}))
@@ -107,6 +134,7 @@ def main(argv) -> int:
   figures["stability"] = timed("figures", stability_figure, logs, os.path.join(fig_dir, "stability.png"))
   if "DecompGAIL" in last_dirs:
     k = int(cfg.figure_scenes)
+    timed("figures", wait, "score rollouts")
     npz = timed("figures", pl.ensure_score_rollouts, last_dirs["DecompGAIL"], scenes[:k], ids[:k], int(cfg.seed),
                 os.path.join(fig_dir, "decompgail_scores.npz"),
                 {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)}, bool(cfg.fast_compile))

@@ -125,6 +125,46 @@ def _rollout_fn(model, rcfg, fast_compile: bool):
   return sim.make_rollout_fn(model, rcfg, compiler_options=FAST_COMPILE if fast_compile else None)
 
 
+def _on_device(tree):
+  """ShapeDtypeStructs of a tree of shapes, placed as `jax.device_put(x, jax.local_devices()[0])` places."""
+  import jax
+  dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+  return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=dev), tree)
+
+
+def _batched(config, batch: int):
+  """`stack_scenes` of `batch` cached scenes of `config.data`'s sizes, as ShapeDtypeStructs (host arrays)."""
+  import jax
+  from decompgail_jax.data import scene as scene_lib
+  d = config.data
+  shapes = scene_lib.scene_shapes(d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points,
+                                  d.max_signal_lanes, d.num_steps)
+  return scene_lib.Scene.from_dict({k: jax.ShapeDtypeStruct((batch,) + s, dt) for k, (s, dt) in shapes.items()})
+
+
+def precompile_policy_rollouts(config, num_rollouts: int, batch: int, fast_compile: bool = False) -> float:
+  """Compiles `policy_rollouts`' program for a policy of `config` (a BC config: model, tokens,
+  data) before any params exist; returns the seconds it took."""
+  import jax
+  from decompgail_jax.models.policy import SmartPolicy
+  from decompgail_jax.models.presets import ModelConfig
+  from decompgail_jax.sim import rollout as sim
+  from decompgail_jax.sim.config import RolloutConfig
+  from decompgail_jax.tokens import agent as agent_tok
+  from decompgail_jax.train import gail
+  from decompgail_jax.train.smart_task import load_vocabulary
+  t0 = time.perf_counter()
+  model = SmartPolicy(ModelConfig.from_config(config.model))
+  table = agent_tok.vocab_table(load_vocabulary(config.tokens))
+  mt, _, inp = gail.template_inputs(config, table, model.cfg.hidden_dim)
+  params = _on_device(jax.eval_shape(lambda k, m, a: model.init(k, m, a)["params"], jax.random.key(0), mt, inp))
+  sb = _batched(config, batch)
+  keys = jax.eval_shape(lambda s: sim.scene_keys(jax.random.key(0), s), sb.scenario_index)
+  fn = _rollout_fn(model, RolloutConfig(num_rollouts=num_rollouts), bool(fast_compile))
+  fn.trace(params, sb, keys, table).lower().compile()
+  return time.perf_counter() - t0
+
+
 def policy_rollouts(model, params, table, scenes, num_rollouts: int, seed: int, batch: int, rollout_cfg=None,
                     fast_compile: bool = False):
   """`num_rollouts` closed-loop rollouts per scene of a policy, as metrics `Rollouts` per scene."""
@@ -150,6 +190,26 @@ def policy_rollouts(model, params, table, scenes, num_rollouts: int, seed: int, 
     for k in range(n):
       per.append(Rollouts(x=out.x[k], y=out.y[k], z=out.z[k], heading=out.heading_10hz[k]))
   return per
+
+
+# -- compiling ahead ----------------------------------------------------------------------------------
+def compile_ahead(cfg: ml_collections.ConfigDict, bc_cfg: ml_collections.ConfigDict, seed: int, workers: int = 1):
+  """A `compile_ahead.Background` of `workers` threads compiling, in the order the study
+  needs them, the programs that do not need BC first: the policy rollouts of the evaluations, each
+  fine-tune's three stages (shared stages compile once), the figures' score rollouts. It pays where
+  cores would idle while the study runs one program at a time, not on 2 cores (configs/demo.py)."""
+  from decompgail_jax.compile_ahead import Background
+  from decompgail_jax.train import gail
+  bg = Background(workers=workers)
+  bg.submit("policy rollouts", lambda: precompile_policy_rollouts(bc_cfg, int(cfg.num_rollouts), int(cfg.rollout_batch),
+                                                                  bool(cfg.fast_compile)))
+  for name, spec in cfg.methods.items():
+    bg.submit(f"fine-tune {name}", lambda spec=spec: gail.precompile(gail_config(cfg, spec, seed), workers=1))
+  if "DecompGAIL" in cfg.methods:
+    bg.submit("score rollouts", lambda: precompile_score_rollouts(
+        gail_config(cfg, cfg.methods["DecompGAIL"], seed), min(int(cfg.figure_scenes), int(cfg.eval_scenes)),
+        bool(cfg.fast_compile)))
+  return bg
 
 
 # -- training -----------------------------------------------------------------------------------------
@@ -203,6 +263,46 @@ def run_slug(name: str) -> str:
 
 
 # -- figures ------------------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=4)
+def _score_fn(spec, fast_compile: bool):
+  """jit(one rollout per scene -> (rollout, the discriminator's policy scores, rewards)) for a GailSpec."""
+  import jax
+  from decompgail_jax.models import discriminator as disc_lib
+  from decompgail_jax.models.policy import SmartPolicy
+  from decompgail_jax.rl import gail_batch
+  from decompgail_jax.sim.rollout import rollout, scene_keys
+  model, disc = SmartPolicy(spec.model), disc_lib.make_discriminator(spec.disc)
+  rcfg = spec.rollout.__class__(**{**spec.rollout.__dict__, "num_rollouts": 1})
+
+  def score(pp, dp, sc, key, table):
+    ro = rollout(pp, model, sc, scene_keys(key, sc.scenario_index), rcfg, table)
+    data = jax.vmap(lambda s, r: gail_batch.prepare_scene(pp, model, table, s, r))(sc, ro)
+    _, pol = gail_batch.disc_scores(disc, dp, data)
+    r, _ = gail_batch.rewards(pol, data.policy, spec.loss)
+    return ro, pol, r
+
+  return jax.jit(score, compiler_options=FAST_COMPILE if fast_compile else None)
+
+
+def precompile_score_rollouts(gail_config, num_scenes: int, fast_compile: bool = False) -> float:
+  """Compiles `score_rollouts`' program for a fine-tune of `gail_config` before it has run."""
+  import jax
+  from decompgail_jax.tokens import agent as agent_tok
+  from decompgail_jax.train import gail, mesh as mesh_lib
+  from decompgail_jax.train.smart_task import load_vocabulary
+  t0 = time.perf_counter()
+  spec = gail.GailSpec.from_config(gail_config)
+  vocab = load_vocabulary(gail_config.tokens)
+  table = agent_tok.vocab_table(vocab)
+  # As `gail.load_run` restores a run: on a 1-device mesh.
+  mesh = mesh_lib.make_mesh(jax.local_devices()[:1])
+  _, abstract = gail.initial_state(gail_config, spec, None, table, vocab.content_hash, mesh)
+  sb = _batched(gail_config, num_scenes)
+  _score_fn(spec, bool(fast_compile)).trace(abstract.policy_params, abstract.disc_params, sb,
+                                            jax.eval_shape(lambda: jax.random.key(0)), table).lower().compile()
+  return time.perf_counter() - t0
+
+
 def score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str, fast_compile: bool = False) -> str:
   """One DecompGAIL rollout per scene with the decomposed discriminator's scores, as a rollout .npz.
 
@@ -212,24 +312,13 @@ def score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str, fast_co
   import jax
   import jax.numpy as jnp
   from decompgail_jax.data.loader import stack_scenes
-  from decompgail_jax.rl import gail_batch
   from decompgail_jax.sim import output as sim_out
-  from decompgail_jax.sim.rollout import rollout, scene_keys
   from decompgail_jax.train import gail
 
   run = gail.load_run(gail_workdir)
-  rcfg = run.spec.rollout.__class__(**{**run.spec.rollout.__dict__, "num_rollouts": 1})
   sb = stack_scenes(list(scenes))
-
-  def fn(pp, dp, sc, key):
-    ro = rollout(pp, run.model, sc, scene_keys(key, sc.scenario_index), rcfg, run.table)
-    data = jax.vmap(lambda s, r: gail_batch.prepare_scene(pp, run.model, run.table, s, r))(sc, ro)
-    _, pol = gail_batch.disc_scores(run.disc, dp, data)
-    r, _ = gail_batch.rewards(pol, data.policy, run.spec.loss)
-    return ro, pol, r
-
-  jfn = jax.jit(fn, compiler_options=FAST_COMPILE if fast_compile else None)
-  ro, pol, r = jax.device_get(jfn(run.policy_params, run.disc_params, sb, jax.random.key(seed)))
+  jfn = _score_fn(run.spec, bool(fast_compile))
+  ro, pol, r = jax.device_get(jfn(run.policy_params, run.disc_params, sb, jax.random.key(seed), run.table))
   d = sim_out.rollout_arrays(ro, sb, ids)
   d["reward"] = np.asarray(r, np.float32)
   d["scene_realism"] = np.asarray(jax.nn.sigmoid(pol.scene_logit), np.float32)

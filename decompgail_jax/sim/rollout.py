@@ -200,7 +200,9 @@ def make_rollout_fn(model: SmartPolicy, cfg: RolloutConfig, mesh: Mesh | None = 
   size); params and table are replicated. mesh=None: no sharding constraints (one device).
   compiler_options: passed to XLA (tests use `xla_options.FAST_COMPILE`: faster compiles).
   """
-  fn = lambda params, scenes, keys, table: rollout(params, model, scenes, keys, cfg, table)
+  def rollout_program(params, scenes, keys, table):
+    return rollout(params, model, scenes, keys, cfg, table)
+  fn = rollout_program
   if mesh is None:
     return jax.jit(fn, compiler_options=compiler_options)
   axis = mesh.axis_names[0]

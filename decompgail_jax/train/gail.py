@@ -245,18 +245,18 @@ def _stage_fn(stage: str, spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile:
   rep, data = mesh_lib.replicated(mesh), mesh_lib.batch_sharded(mesh)
   opts = FAST_COMPILE if fast_compile else None
   if stage == "collect":
-    def fn(params, batch, table, key, step):
+    def collect_stage(params, batch, table, key, step):
       return collect(params, batch, table, iteration_keys(key, step)[0], spec=spec)
-    return jax.jit(fn, in_shardings=(rep, data, rep, rep, rep), out_shardings=data, compiler_options=opts)
+    return jax.jit(collect_stage, in_shardings=(rep, data, rep, rep, rep), out_shardings=data, compiler_options=opts)
   if stage == "disc":
-    def fn(params, opt_state, d, key, step):
+    def disc_stage(params, opt_state, d, key, step):
       return disc_update(params, opt_state, d, iteration_keys(key, step)[1], spec=spec)
-    return jax.jit(fn, in_shardings=(rep, rep, data, rep, rep), out_shardings=(rep, rep, data, data, rep),
+    return jax.jit(disc_stage, in_shardings=(rep, rep, data, rep, rep), out_shardings=(rep, rep, data, data, rep),
                    donate_argnums=(0, 1), compiler_options=opts)
-  def fn(params, opt_state, d, adv, ret, step):
+  def policy_stage(params, opt_state, d, adv, ret, step):
     p, o, m = policy_update(params, opt_state, d, adv, ret, spec=spec)
     return p, o, step + 1, m
-  return jax.jit(fn, in_shardings=(rep, rep, data, data, data, rep), out_shardings=(rep, rep, rep, rep),
+  return jax.jit(policy_stage, in_shardings=(rep, rep, data, data, data, rep), out_shardings=(rep, rep, rep, rep),
                  donate_argnums=(0, 1), compiler_options=opts)
 
 
@@ -285,6 +285,54 @@ def make_iteration_fn(spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile: boo
     return new, {**metrics, **p_metrics}
 
   return run
+
+
+def lower_stages(spec: GailSpec, mesh: jax.sharding.Mesh, state, batch, table, fast_compile: bool = False) -> dict:
+  """The three stages of `make_iteration_fn` traced and lowered for these inputs, unrun:
+  {"collect" | "disc" | "policy": jax.stages.Lowered}, for `compile_ahead.compile_all`.
+
+  state / batch / table: concrete or abstract (`jax.ShapeDtypeStruct` trees with the shardings the
+  loop's values will have); each stage's inputs are its predecessor's output shapes."""
+  sc, sd, sp = stage_specs(spec)
+  f_c = _stage_fn("collect", sc, mesh, fast_compile)
+  f_d = _stage_fn("disc", sd, mesh, fast_compile)
+  f_p = _stage_fn("policy", sp, mesh, fast_compile)
+  t_c = f_c.trace(state.policy_params, batch, table, state.key, state.step)
+  data = t_c.out_info
+  t_d = f_d.trace(state.disc_params, state.disc_opt_state, data, state.key, state.step)
+  adv, ret = t_d.out_info[2], t_d.out_info[3]
+  t_p = f_p.trace(state.policy_params, state.policy_opt_state, data, adv, ret, state.step)
+  return {"collect": t_c.lower(), "disc": t_d.lower(), "policy": t_p.lower()}
+
+
+def abstract_batch(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh):
+  """The loader's training batch as the loop places it: `Batch` of ShapeDtypeStructs [S, ...] on 'data'."""
+  from decompgail_jax.data.loader import Batch
+  d, S = config.data, int(config.gail.global_batch)
+  shapes = scene_lib.scene_shapes(d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points,
+                                  d.max_signal_lanes, d.num_steps)
+  sh = mesh_lib.batch_sharded(mesh)
+  scene = scene_lib.Scene.from_dict({k: jax.ShapeDtypeStruct((S,) + s, dt, sharding=sh)
+                                     for k, (s, dt) in shapes.items()})
+  return Batch(scene=scene, mask=jax.ShapeDtypeStruct((S,), np.bool_, sharding=sh))
+
+
+def precompile(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh | None = None,
+               workers: int = 1) -> dict[str, float]:
+  """Compiles the iteration's three stages for `config` before any data or checkpoint exists (e.g.
+  in a background thread while BC trains on an accelerator), so `train_and_evaluate(config, ...)`
+  in this process starts at once; stages shared with runs compiled before are free. Returns
+  compile seconds per stage. workers: stages compiled at once (on 2 CPU cores 2 was slower than 1:
+  XLA's CPU compiler already uses both)."""
+  from decompgail_jax import compile_ahead
+  from decompgail_jax.train.smart_task import load_vocabulary
+  mesh = mesh_lib.make_mesh() if mesh is None else mesh
+  spec = GailSpec.from_config(config)
+  vocab = load_vocabulary(config.tokens)
+  table = jax.device_put(agent_tok.vocab_table(vocab), mesh_lib.replicated(mesh))
+  _, abstract = initial_state(config, spec, None, table, vocab.content_hash, mesh)
+  lowered = lower_stages(spec, mesh, abstract, abstract_batch(config, mesh), table, bool(config.gail.fast_compile))
+  return compile_ahead.compile_all(lowered, workers)
 
 
 # ----------------------------------------------------------------------------------------------
