@@ -47,3 +47,16 @@ def test_stability_figure_wrong_keys(tmp_path):
   bad.write_text('{"step": 0}\n{oops\n')
   with pytest.raises(UserError, match="bad.jsonl line 2"):
     figures.read_jsonl(bad)
+
+
+def test_stability_figure_without_evaluations_says_so(tmp_path):
+  # Fine-tunes run with gail.eval_every=0 (bin/demo --quick) log no meta-metric: the right panel
+  # carries a note instead of blank axes, and differs from a figure that has the curve.
+  recs = [{"step": i, "disc/policy_score_mean": 0.4, "disc/policy_score_std": 0.05} for i in range(1, 4)]
+  empty, full = tmp_path / "empty.png", tmp_path / "full.png"
+  figures.stability_figure({"a": recs}, empty, dpi=50)
+  figures.stability_figure({"a": [dict(r, **{"eval/metametric": 0.6}) for r in recs]}, full, dpi=50)
+  right = lambda p: np.asarray(iio.imread(p))[40:160, 330:520, :3].astype(int)
+  note = right(empty)
+  assert (note < 200).any(), "the empty panel shows no note"
+  assert not np.array_equal(note, right(full))

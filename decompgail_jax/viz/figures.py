@@ -95,6 +95,9 @@ def stability_figure(logs: Mapping[str, str | os.PathLike | Sequence[dict]], pat
   ax_s.set(xlabel="training iteration", ylabel="discriminator score (policy samples)",
            title="Discriminator realism score (mean ± std)")
   ax_m.set(xlabel="training iteration", ylabel="realism meta-metric", title="Realism meta-metric")
+  if not ax_m.lines:  # say why the panel is empty rather than leave blank axes
+    ax_m.text(0.5, 0.5, f"no {metric_key} in the logs\n(no evaluation during fine-tuning)", ha="center",
+              va="center", transform=ax_m.transAxes, color="grey")
   for ax in (ax_s, ax_m):
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
