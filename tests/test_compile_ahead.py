@@ -8,7 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import ml_collections
+
 from decompgail_jax import compile_ahead
+from decompgail_jax.data.loader import stack_scenes
+from decompgail_jax.data.scene import abstract_scene, dummy_scene
 
 
 @pytest.fixture
@@ -106,3 +110,20 @@ def test_background_close_drops_jobs_not_started():
 
 def test_default_workers_is_positive():
   assert 1 <= compile_ahead.default_workers() <= 4
+
+
+def test_abstract_scene_matches_stacked_scenes():
+  # What the demo and gail.precompile compile for must be what the loader stacks: same tree,
+  # shapes and dtypes, or the first real call compiles again.
+  d = ml_collections.ConfigDict(dict(max_agents=6, max_map_tokens=20, max_edge_points=8, max_lane_points=12,
+                                     max_signal_lanes=2, num_steps=91))
+  rng = np.random.default_rng(0)
+  real = stack_scenes([dummy_scene(rng, max_agents=6, max_map_tokens=20, max_edge_points=8, max_lane_points=12)
+                       for _ in range(3)])
+  ab = abstract_scene(d, 3)
+  got = jax.tree_util.tree_flatten_with_path(ab)[0]
+  want = jax.tree_util.tree_flatten_with_path(real)[0]
+  assert [p for p, _ in got] == [p for p, _ in want]
+  for (path, a), (_, r) in zip(got, want):
+    assert a.shape == r.shape and a.dtype == r.dtype, (jax.tree_util.keystr(path), a, r.shape, r.dtype)
+  assert abstract_scene(d).agent_xyz.shape == (6, 91, 3)

@@ -117,6 +117,18 @@ def scene_shapes(max_agents: int, max_map_tokens: int, max_edge_points: int, max
   }
 
 
+def abstract_scene(data_cfg, batch: int | None = None, sharding=None) -> "Scene":
+  """A `Scene` of `jax.ShapeDtypeStruct`s at a data config's sizes (max_agents, max_map_tokens,
+  max_edge_points, max_lane_points, max_signal_lanes, num_steps): unbatched, or [batch, ...] with
+  `sharding` (None: host arrays, as `stack_scenes` gives). For tracing and compiling ahead."""
+  import jax
+  d = data_cfg
+  shapes = scene_shapes(d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points, d.max_signal_lanes,
+                        d.num_steps)
+  lead = () if batch is None else (int(batch),)
+  return Scene.from_dict({k: jax.ShapeDtypeStruct(lead + s, dt, sharding=sharding) for k, (s, dt) in shapes.items()})
+
+
 def dummy_scene(rng: np.random.Generator, max_agents: int = 8, max_map_tokens: int = 32, max_edge_points: int = 16,
                 max_lane_points: int = 16, max_signal_lanes: int = 2, num_real_agents: int | None = None) -> Scene:
   """A random but well-formed scene for unit tests of models (straight-ish motion, valid masks)."""

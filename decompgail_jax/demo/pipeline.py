@@ -132,20 +132,11 @@ def _on_device(tree):
   return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=dev), tree)
 
 
-def _batched(config, batch: int):
-  """`stack_scenes` of `batch` cached scenes of `config.data`'s sizes, as ShapeDtypeStructs (host arrays)."""
-  import jax
-  from decompgail_jax.data import scene as scene_lib
-  d = config.data
-  shapes = scene_lib.scene_shapes(d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points,
-                                  d.max_signal_lanes, d.num_steps)
-  return scene_lib.Scene.from_dict({k: jax.ShapeDtypeStruct((batch,) + s, dt) for k, (s, dt) in shapes.items()})
-
-
 def precompile_policy_rollouts(config, num_rollouts: int, batch: int, fast_compile: bool = False) -> float:
   """Compiles `policy_rollouts`' program for a policy of `config` (a BC config: model, tokens,
   data) before any params exist; returns the seconds it took."""
   import jax
+  from decompgail_jax.data.scene import abstract_scene
   from decompgail_jax.models.policy import SmartPolicy
   from decompgail_jax.models.presets import ModelConfig
   from decompgail_jax.sim import rollout as sim
@@ -158,7 +149,7 @@ def precompile_policy_rollouts(config, num_rollouts: int, batch: int, fast_compi
   table = agent_tok.vocab_table(load_vocabulary(config.tokens))
   mt, _, inp = gail.template_inputs(config, table, model.cfg.hidden_dim)
   params = _on_device(jax.eval_shape(lambda k, m, a: model.init(k, m, a)["params"], jax.random.key(0), mt, inp))
-  sb = _batched(config, batch)
+  sb = abstract_scene(config.data, batch)  # stack_scenes of `batch` cached scenes, as shapes
   keys = jax.eval_shape(lambda s: sim.scene_keys(jax.random.key(0), s), sb.scenario_index)
   fn = _rollout_fn(model, RolloutConfig(num_rollouts=num_rollouts), bool(fast_compile))
   fn.trace(params, sb, keys, table).lower().compile()
@@ -287,6 +278,7 @@ def _score_fn(spec, fast_compile: bool):
 def precompile_score_rollouts(gail_config, num_scenes: int, fast_compile: bool = False) -> float:
   """Compiles `score_rollouts`' program for a fine-tune of `gail_config` before it has run."""
   import jax
+  from decompgail_jax.data.scene import abstract_scene
   from decompgail_jax.tokens import agent as agent_tok
   from decompgail_jax.train import gail, mesh as mesh_lib
   from decompgail_jax.train.smart_task import load_vocabulary
@@ -297,7 +289,7 @@ def precompile_score_rollouts(gail_config, num_scenes: int, fast_compile: bool =
   # As `gail.load_run` restores a run: on a 1-device mesh.
   mesh = mesh_lib.make_mesh(jax.local_devices()[:1])
   _, abstract = gail.initial_state(gail_config, spec, None, table, vocab.content_hash, mesh)
-  sb = _batched(gail_config, num_scenes)
+  sb = abstract_scene(gail_config.data, num_scenes)
   _score_fn(spec, bool(fast_compile)).trace(abstract.policy_params, abstract.disc_params, sb,
                                             jax.eval_shape(lambda: jax.random.key(0)), table).lower().compile()
   return time.perf_counter() - t0

@@ -308,13 +308,8 @@ def lower_stages(spec: GailSpec, mesh: jax.sharding.Mesh, state, batch, table, f
 def abstract_batch(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh):
   """The loader's training batch as the loop places it: `Batch` of ShapeDtypeStructs [S, ...] on 'data'."""
   from decompgail_jax.data.loader import Batch
-  d, S = config.data, int(config.gail.global_batch)
-  shapes = scene_lib.scene_shapes(d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points,
-                                  d.max_signal_lanes, d.num_steps)
-  sh = mesh_lib.batch_sharded(mesh)
-  scene = scene_lib.Scene.from_dict({k: jax.ShapeDtypeStruct((S,) + s, dt, sharding=sh)
-                                     for k, (s, dt) in shapes.items()})
-  return Batch(scene=scene, mask=jax.ShapeDtypeStruct((S,), np.bool_, sharding=sh))
+  S, sh = int(config.gail.global_batch), mesh_lib.batch_sharded(mesh)
+  return Batch(scene=scene_lib.abstract_scene(config.data, S, sh), mask=jax.ShapeDtypeStruct((S,), np.bool_, sharding=sh))
 
 
 def precompile(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh | None = None,
@@ -322,8 +317,8 @@ def precompile(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh | None
   """Compiles the iteration's three stages for `config` before any data or checkpoint exists (e.g.
   in a background thread while BC trains on an accelerator), so `train_and_evaluate(config, ...)`
   in this process starts at once; stages shared with runs compiled before are free. Returns
-  compile seconds per stage. workers: stages compiled at once (on 2 CPU cores 2 was slower than 1:
-  XLA's CPU compiler already uses both)."""
+  compile seconds per stage. workers: stages compiled at once (on 2 CPU cores 2 was no faster than
+  1, `bin/benchmark gail_compile`: XLA's CPU compiler already uses both)."""
   from decompgail_jax import compile_ahead
   from decompgail_jax.train.smart_task import load_vocabulary
   mesh = mesh_lib.make_mesh() if mesh is None else mesh
