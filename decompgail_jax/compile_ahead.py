@@ -1,9 +1,10 @@
 """Compiling jitted programs before their first call, several at once.
 
-XLA's compiler works mostly on one thread and releases the GIL while it does, so programs that do
-not depend on each other compile in parallel threads, and a program compiled in a background
-thread costs the main thread nothing while it runs others (on 2 CPU cores most of the demo's time
-was XLA compiling one program after another).
+XLA releases the GIL while it compiles, so programs that do not depend on each other can compile
+in parallel threads, and a program compiled in a background thread is ready when the caller gets
+to it. That pays where cores would otherwise idle (host cores while an accelerator trains); on 2
+CPU cores XLA's compiler and the running programs already keep both busy, and it measured no
+faster there (`bin/benchmark gail_compile`, README).
 
 `jax.jit(f).trace(*args).lower().compile()` fills the jit's in-memory caches (and the persistent
 compilation cache when one is set), so a later call `f(*concrete)` whose arguments have the same
@@ -33,7 +34,7 @@ def default_workers() -> int:
 def compile_all(lowered: Mapping[str, Any], workers: int | None = None) -> dict[str, float]:
   """Compiles `jax.stages.Lowered` programs on up to `workers` threads; returns seconds per name.
 
-  An error in one program is raised after all have finished (the first one, by name order)."""
+  An error in one program is raised after all have finished (the first failing one in `lowered`'s order)."""
   workers = default_workers() if workers is None else max(1, int(workers))
 
   def one(item):
@@ -51,7 +52,7 @@ def compile_all(lowered: Mapping[str, Any], workers: int | None = None) -> dict[
 
 
 class Background:
-  """Runs compile jobs (callables) in order on one background thread, while the caller goes on.
+  """Runs compile jobs (callables) in submission order on `workers` background threads, while the caller goes on.
 
   `wait(name)` before the first call of a job's programs: it blocks until that job is done, so the
   program is not compiled twice at once. A failed job is logged and forgotten: the real call then

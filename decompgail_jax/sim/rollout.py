@@ -202,9 +202,9 @@ def make_rollout_fn(model: SmartPolicy, cfg: RolloutConfig, mesh: Mesh | None = 
   """
   def rollout_program(params, scenes, keys, table):
     return rollout(params, model, scenes, keys, cfg, table)
-  fn = rollout_program
   if mesh is None:
-    return jax.jit(fn, compiler_options=compiler_options)
+    return jax.jit(rollout_program, compiler_options=compiler_options)
   axis = mesh.axis_names[0]
   rep, batch = NamedSharding(mesh, PartitionSpec()), NamedSharding(mesh, PartitionSpec(axis))
-  return jax.jit(fn, in_shardings=(rep, batch, batch, rep), out_shardings=batch, compiler_options=compiler_options)
+  return jax.jit(rollout_program, in_shardings=(rep, batch, batch, rep), out_shardings=batch,
+                 compiler_options=compiler_options)
