@@ -1,7 +1,36 @@
-"""XLA compiler options shared by every jitted entry point that offers a fast-compile mode.
+"""XLA compiler options for the project's jitted programs: `compiler_options(fast, cpu_level)`.
 
-FAST_COMPILE: backend optimisation level 0 and no expensive LLVM passes. On CPU this roughly halves
-compile time (a 1-layer nano forward+backward: 51 s -> 19 s), at the price of somewhat slower steps;
-for smoke runs, tests and short demos, passed as `jax.jit(..., compiler_options=FAST_COMPILE)`.
+FAST_COMPILE (`fast=True`): backend optimisation level 0 and no expensive LLVM passes; on CPU it
+roughly halves compile time at the price of much slower steps (a nano BC step 2.2 s -> 6.4 s), for
+smoke runs, tests and one-shot programs.
+
+ROLLOUT_CPU_LEVEL = 2 (LLVM -O2 instead of XLA's default -O3) for the programs that are mostly the
+closed-loop rollout (the rollout itself, GAIL's collect stage, the demo's scoring): on CPU the rollout
+compiles about a quarter faster at the same run time. Training steps keep XLA's default, because
+the BC step compiled a quarter faster at level 2 but ran 3-28% slower (`bin/benchmark xla_level`).
+Other backends, and a process whose XLA_FLAGS names a level itself (bin/test does), get XLA's defaults.
 """
+from __future__ import annotations
+
+import os
+
+import jax
+
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+ROLLOUT_CPU_LEVEL = 2
+_LEVEL_FLAG = "xla_backend_optimization_level"
+
+
+def compiler_options(fast: bool = False, cpu_level: int | None = None) -> dict | None:
+  """`compiler_options` for `jax.jit`: a copy of FAST_COMPILE if fast; else {level: cpu_level} on the
+  CPU backend when cpu_level is given and XLA_FLAGS names no level; else None (XLA's defaults)."""
+  if fast:
+    return dict(FAST_COMPILE)
+  if cpu_level is None or _LEVEL_FLAG in os.environ.get("XLA_FLAGS", "") or jax.default_backend() != "cpu":
+    return None
+  return {_LEVEL_FLAG: int(cpu_level)}
+
+
+def rollout_compiler_options(fast: bool = False) -> dict | None:
+  """`compiler_options(fast, ROLLOUT_CPU_LEVEL)`: for programs that are mostly the rollout."""
+  return compiler_options(fast, ROLLOUT_CPU_LEVEL)

@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from decompgail_jax.cli.common import make_parser, run
 from decompgail_jax.errors import UserError
-from decompgail_jax.xla_options import FAST_COMPILE
+from decompgail_jax.xla_options import rollout_compiler_options
 
 DEFAULT_METADATA = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "configs",
                                                  "submission.py"))
@@ -196,8 +196,7 @@ def main(argv) -> int:
   batch = args.batch_size or n_dev
   batch = -(-batch // n_dev) * n_dev  # a multiple of the device count
   mesh = data_mesh()
-  run_fn = make_rollout_fn(model, rcfg, mesh,
-                           FAST_COMPILE if args.fast_compile else None)
+  run_fn = make_rollout_fn(model, rcfg, mesh, rollout_compiler_options(args.fast_compile))
   buckets = _buckets(args.agent_buckets, int(config.data.max_agents))
   base_key = jax.random.key(args.seed)
   params = jax.device_put(params, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))

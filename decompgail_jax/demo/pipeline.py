@@ -20,7 +20,7 @@ import ml_collections
 import numpy as np
 
 from decompgail_jax.errors import UserError
-from decompgail_jax.xla_options import FAST_COMPILE
+from decompgail_jax.xla_options import rollout_compiler_options
 
 SPLIT_CACHE = {"train": "training", "val": "validation", "test": "testing"}
 
@@ -122,7 +122,7 @@ def evaluate(scenes, ids, rollouts, path: str, batch_size: int = 4, key=None) ->
 def _rollout_fn(model, rcfg, fast_compile: bool):
   """One jitted rollout per (model, settings): BC and every fine-tune share a single compile."""
   from decompgail_jax.sim import rollout as sim
-  return sim.make_rollout_fn(model, rcfg, compiler_options=FAST_COMPILE if fast_compile else None)
+  return sim.make_rollout_fn(model, rcfg, compiler_options=rollout_compiler_options(fast_compile))
 
 
 def _on_device(tree):
@@ -272,7 +272,7 @@ def _score_fn(spec, fast_compile: bool):
     r, _ = gail_batch.rewards(pol, data.policy, spec.loss)
     return ro, pol, r
 
-  return jax.jit(score, compiler_options=FAST_COMPILE if fast_compile else None)
+  return jax.jit(score, compiler_options=rollout_compiler_options(fast_compile))
 
 
 def precompile_score_rollouts(gail_config, num_scenes: int, fast_compile: bool = False) -> float:

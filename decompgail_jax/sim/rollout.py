@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from decompgail_jax import xla_options
 from decompgail_jax.data.scene import CURRENT_INDEX, NUM_FUTURE, Scene
 from decompgail_jax.models.policy import SmartPolicy, agent_inputs, cache_from_output, step_inputs
 from decompgail_jax.sim import sampling
@@ -198,8 +199,11 @@ def make_rollout_fn(model: SmartPolicy, cfg: RolloutConfig, mesh: Mesh | None = 
 
   Scenes, keys and outputs are split along the scene axis (S must be a multiple of the mesh
   size); params and table are replicated. mesh=None: no sharding constraints (one device).
-  compiler_options: passed to XLA (tests use `xla_options.FAST_COMPILE`: faster compiles).
+  compiler_options: passed to XLA; None: `xla_options.rollout_compiler_options()` (level 2 on CPU:
+  faster compiles, same speed), {}: XLA's defaults (tests pass `xla_options.FAST_COMPILE`).
   """
+  if compiler_options is None:
+    compiler_options = xla_options.rollout_compiler_options()
   def rollout_program(params, scenes, keys, table):
     return rollout(params, model, scenes, keys, cfg, table)
   if mesh is None:

@@ -140,8 +140,8 @@ def make_steps(task: BCTask, tx: optax.GradientTransformation, cfg: ml_collectio
   shardings = jax.tree.map(lambda a: a.sharding, abstract_state)
   rep, data = mesh_lib.replicated(mesh), mesh_lib.batch_sharded(mesh)
   kw = dict(predict=task.predict, label_smoothing=float(cfg.label_smoothing), topk=int(cfg.topk))
-  from decompgail_jax.xla_options import FAST_COMPILE
-  opts = FAST_COMPILE if cfg.get("fast_compile", False) else None
+  from decompgail_jax.xla_options import compiler_options
+  opts = compiler_options(cfg.get("fast_compile", False))
   train = jax.jit(functools.partial(train_step, tx=tx, **kw), in_shardings=(shardings, data),
                   out_shardings=(shardings, rep), donate_argnums=0, compiler_options=opts)
   evaluate = jax.jit(functools.partial(eval_step, **kw), in_shardings=(shardings.params, data), out_shardings=rep,

@@ -54,7 +54,7 @@ from decompgail_jax.tokens import map as map_tok
 from decompgail_jax.train import checkpointing, mesh as mesh_lib, metrics_log, optim
 from decompgail_jax.train.bc import StopSignals, TrainingDivergedError
 from decompgail_jax.train.gail_config import GailLossConfig
-from decompgail_jax.xla_options import FAST_COMPILE
+from decompgail_jax.xla_options import compiler_options, rollout_compiler_options
 
 _log = logging.getLogger(__name__)
 
@@ -243,11 +243,13 @@ def stage_specs(spec: GailSpec) -> tuple[GailSpec, GailSpec, GailSpec]:
 @functools.lru_cache(maxsize=16)
 def _stage_fn(stage: str, spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile: bool):
   rep, data = mesh_lib.replicated(mesh), mesh_lib.batch_sharded(mesh)
-  opts = FAST_COMPILE if fast_compile else None
+  opts = compiler_options(fast_compile)
   if stage == "collect":
     def collect_stage(params, batch, table, key, step):
       return collect(params, batch, table, iteration_keys(key, step)[0], spec=spec)
-    return jax.jit(collect_stage, in_shardings=(rep, data, rep, rep, rep), out_shardings=data, compiler_options=opts)
+    # mostly the rollout: XLA CPU level 2 compiles it faster at the same speed (xla_options)
+    return jax.jit(collect_stage, in_shardings=(rep, data, rep, rep, rep), out_shardings=data,
+                   compiler_options=rollout_compiler_options(fast_compile))
   if stage == "disc":
     def disc_stage(params, opt_state, d, key, step):
       return disc_update(params, opt_state, d, iteration_keys(key, step)[1], spec=spec)
