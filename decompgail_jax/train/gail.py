@@ -339,12 +339,8 @@ def template_inputs(config: ml_collections.ConfigDict, table: agent_tok.VocabTab
   """Inputs of one scene at the configured sizes, as shapes only (`jax.ShapeDtypeStruct` trees):
   (map tokens, MapFeatures, AgentInputs), for `eval_shape`-based inits. Traced, never run: run
   eagerly, tokenizing a zero scene costs ~180 small compiles (~20 s on CPU)."""
-  d = config.data
-  shapes = scene_lib.scene_shapes(d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points,
-                                  d.max_signal_lanes, d.num_steps)
-
   def build():
-    scene = scene_lib.Scene.from_dict({k: jnp.zeros(s, dt) for k, (s, dt) in shapes.items()})
+    scene = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), scene_lib.abstract_scene(config.data))
     tokens = agent_tok.tokenize_scene(scene, table)
     mt = map_tok.map_tokens(scene)
     M = mt.pos.shape[0]

@@ -70,10 +70,7 @@ def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
     return tokens, map_tok.map_tokens(scene), agent_inputs(tokens, table, scene.agent_shape)
 
   def init_params(key: jax.Array) -> Any:
-    d = config.data
-    shapes = scene_lib.scene_shapes(d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points,
-                                    d.max_signal_lanes, d.num_steps)
-    scene = scene_lib.Scene.from_dict({k: jnp.zeros(s, dt) for k, (s, dt) in shapes.items()})
+    scene = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), scene_lib.abstract_scene(config.data))
     _, mt, inp = scene_inputs(scene)
     return model.init({"params": key}, mt, inp)["params"]
 
