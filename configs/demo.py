@@ -1,6 +1,6 @@
 """The demo study run by bin/demo (sizes for 2 CPU cores).
 
-  bin/demo                 # full study (well over its 25-min goal on 2 CPU cores; README)
+  bin/demo                 # full study (about 34 min on 2 CPU cores with a cold XLA cache; the 25-min goal is not met)
   bin/demo --quick         # a first look (about 9 min on 2 cores with a cold XLA cache; the 5-min goal is not met)
   bin/demo --seeds 3       # fine-tunes repeated with 3 seeds, mean and std in the report
   bin/demo --config configs/demo.py:smoke workdir=/tmp/d data_root=/tmp/d/syn cache_root=/tmp/d/cache
