@@ -12,11 +12,10 @@ measured in the same run.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
-import sys
 import time
+
+from decompgail_jax.benchmarks import _fresh_process as fresh_process
 
 _CHILD = """
 import json, sys, time
@@ -35,14 +34,7 @@ print("RESULT " + json.dumps({"wall": time.perf_counter() - t0, "stages": secs})
 
 
 def measure(variant: str, method: str, workers: int) -> dict:
-  root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-  env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-  out = subprocess.run([sys.executable, "-c", _CHILD, variant, method, str(workers)], cwd=root, env=env,
-                       capture_output=True, text=True, check=False)
-  line = next((l for l in out.stdout.splitlines() if l.startswith("RESULT ")), None)
-  if out.returncode != 0 or line is None:
-    raise SystemExit(f"benchmark gail_compile: workers={workers} failed:\n{out.stderr[-3000:]}")
-  return json.loads(line[len("RESULT "):])
+  return fresh_process.run(_CHILD, [variant, method, workers], f"benchmark gail_compile: workers={workers}")
 
 
 def main(argv=None) -> int:

@@ -18,12 +18,11 @@ same run.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
-import subprocess
-import sys
 import time
+
+from decompgail_jax.benchmarks import _fresh_process as fresh_process
 
 _CHILD = """
 import json, sys
@@ -84,17 +83,11 @@ def collect_bench() -> dict:
 
 
 def measure(program: str, level: int, a: argparse.Namespace) -> dict:
-  root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-  env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+  env = dict(os.environ)
   flags = re.sub(r"--xla_backend_optimization_level=\S+", "", env.get("XLA_FLAGS", "")).split()
   env["XLA_FLAGS"] = " ".join(flags + [f"--xla_backend_optimization_level={level}"])
   args = [program, a.preset, a.agents, a.map_tokens, a.batch, a.rollouts, a.steps]
-  out = subprocess.run([sys.executable, "-c", _CHILD, *map(str, args)], cwd=root, env=env,
-                       capture_output=True, text=True, check=False)
-  line = next((l for l in out.stdout.splitlines() if l.startswith("RESULT ")), None)
-  if out.returncode != 0 or line is None:
-    raise SystemExit(f"benchmark xla_level: {program} at level {level} failed:\n{out.stderr[-3000:]}")
-  return json.loads(line[len("RESULT "):])
+  return fresh_process.run(_CHILD, args, f"benchmark xla_level: {program} at level {level}", env)
 
 
 def main(argv=None) -> int:
