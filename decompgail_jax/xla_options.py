@@ -1,13 +1,13 @@
 """XLA compiler options for the project's jitted programs: `compiler_options(fast, cpu_level)`.
 
-FAST_COMPILE (`fast=True`): backend optimisation level 0 and no expensive LLVM passes; on CPU it
-roughly halves compile time at the price of much slower steps (a nano BC step 2.2 s -> 6.4 s), for
-smoke runs, tests and one-shot programs.
+FAST_COMPILE (`fast=True`): backend optimisation level 0 and no expensive LLVM passes, for smoke
+runs and tests; on CPU faster compiles for much slower programs (level 0 alone, for the quick
+demo's BC step: 0.68x the compile time, 2.87x the step time).
 
 ROLLOUT_CPU_LEVEL = 2 (LLVM -O2 instead of XLA's default -O3) for the programs that are mostly the
-closed-loop rollout (the rollout itself, GAIL's collect stage, the demo's scoring): on CPU the rollout
-compiles about a quarter faster at the same run time. Training steps keep XLA's default, because
-the BC step compiled a quarter faster at level 2 but ran 3-28% slower (`bin/benchmark xla_level`).
+closed-loop rollout (the rollout itself, GAIL's collect stage, the demo's scoring): on CPU they
+compiled 12-26% faster at the same run time (0.91-1.04x). Training steps keep XLA's default: the BC
+step compiled 25% faster at level 2 but ran 29% slower. All from `bin/benchmark xla_level`.
 Other backends, and a process whose XLA_FLAGS names a level itself (bin/test does), get XLA's defaults.
 """
 from __future__ import annotations
