@@ -53,15 +53,10 @@ def collect_bench() -> dict:
   from decompgail_jax.data.loader import Batch, stack_scenes
   from decompgail_jax.data.scene import dummy_scene
   from decompgail_jax.demo import pipeline as pl
-  from decompgail_jax.tokens import agent as agent_tok
   from decompgail_jax.train import gail, mesh as mesh_lib
-  from decompgail_jax.train.smart_task import load_vocabulary
   config = pl.gail_config(load_config("configs/demo.py:quick"), "configs/decompgail.py", 0)
   mesh = mesh_lib.make_mesh()
-  spec = gail.GailSpec.from_config(config)
-  vocab = load_vocabulary(config.tokens)
-  table = jax.device_put(agent_tok.vocab_table(vocab), mesh_lib.replicated(mesh))
-  _, abstract = gail.initial_state(config, spec, None, table, vocab.content_hash, mesh)
+  spec, table, abstract = gail.abstract_inputs(config, mesh)
   lowered = gail.lower_stages(spec, mesh, abstract, gail.abstract_batch(config, mesh), table)["collect"]
   t0 = time.perf_counter()
   compiled = lowered.compile()

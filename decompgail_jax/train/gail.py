@@ -322,14 +322,21 @@ def precompile(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh | None
   compile seconds per stage. workers: stages compiled at once (on 2 CPU cores 2 was no faster than
   1, `bin/benchmark gail_compile`: XLA's CPU compiler already uses both)."""
   from decompgail_jax import compile_ahead
-  from decompgail_jax.train.smart_task import load_vocabulary
   mesh = mesh_lib.make_mesh() if mesh is None else mesh
+  spec, table, abstract = abstract_inputs(config, mesh)
+  lowered = lower_stages(spec, mesh, abstract, abstract_batch(config, mesh), table, bool(config.gail.fast_compile))
+  return compile_ahead.compile_all(lowered, workers)
+
+
+def abstract_inputs(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh):
+  """(GailSpec, the vocabulary table on the mesh, the abstract `GailState`) of a fine-tune's config, from
+  the config alone (no data, no checkpoint): what `lower_stages` needs besides the batch."""
+  from decompgail_jax.train.smart_task import load_vocabulary
   spec = GailSpec.from_config(config)
   vocab = load_vocabulary(config.tokens)
   table = jax.device_put(agent_tok.vocab_table(vocab), mesh_lib.replicated(mesh))
   _, abstract = initial_state(config, spec, None, table, vocab.content_hash, mesh)
-  lowered = lower_stages(spec, mesh, abstract, abstract_batch(config, mesh), table, bool(config.gail.fast_compile))
-  return compile_ahead.compile_all(lowered, workers)
+  return spec, table, abstract
 
 
 # ----------------------------------------------------------------------------------------------
