@@ -137,7 +137,7 @@ def precompile_policy_rollouts(config, num_rollouts: int, batch: int, fast_compi
   data) before any params exist; returns the seconds it took."""
   import jax
   from decompgail_jax.data.scene import abstract_scene
-  from decompgail_jax.models.policy import SmartPolicy
+  from decompgail_jax.models.policy import SmartPolicy, param_shapes
   from decompgail_jax.models.presets import ModelConfig
   from decompgail_jax.sim import rollout as sim
   from decompgail_jax.sim.config import RolloutConfig
@@ -148,7 +148,7 @@ def precompile_policy_rollouts(config, num_rollouts: int, batch: int, fast_compi
   model = SmartPolicy(ModelConfig.from_config(config.model))
   table = agent_tok.vocab_table(load_vocabulary(config.tokens))
   mt, _, inp = gail.template_inputs(config, table, model.cfg.hidden_dim)
-  params = _on_device(jax.eval_shape(lambda k, m, a: model.init(k, m, a)["params"], jax.random.key(0), mt, inp))
+  params = _on_device(param_shapes(model, mt, inp))
   sb = abstract_scene(config.data, batch)  # stack_scenes of `batch` cached scenes, as shapes
   keys = jax.eval_shape(lambda s: sim.scene_keys(jax.random.key(0), s), sb.scenario_index)
   fn = _rollout_fn(model, RolloutConfig(num_rollouts=num_rollouts), bool(fast_compile))

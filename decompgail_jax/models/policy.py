@@ -24,7 +24,7 @@ from decompgail_jax.tokens.agent import AgentTokens, VocabTable, token_box_featu
 from decompgail_jax.tokens.map import MapTokens
 
 __all__ = ["SmartPolicy", "AgentInputs", "AgentStepInputs", "DecoderCache", "DecoderOutput", "MapFeatures",
-           "agent_inputs", "step_inputs", "init_cache", "cache_from_output", "fast_init"]
+           "agent_inputs", "step_inputs", "init_cache", "cache_from_output", "fast_init", "param_shapes"]
 
 
 class SmartPolicy(nn.Module):
@@ -65,6 +65,11 @@ def agent_inputs(tokens: AgentTokens, table: VocabTable, shape, pos=None, headin
 def step_inputs(table: VocabTable, agent_type, idx, pos, heading, valid) -> AgentStepInputs:
   """One step's inputs: the chosen token idx [A] (ending at pos [A, 2], heading [A]) and validity [A]."""
   return AgentStepInputs(pos=pos, heading=heading, valid=valid, token_box=token_box_features(table, agent_type, idx))
+
+
+def param_shapes(model: SmartPolicy, map_tokens: MapTokens, agents: AgentInputs) -> dict:
+  """The parameter tree's shapes (`jax.eval_shape` of `init`, nothing computed)."""
+  return jax.eval_shape(lambda k, m, a: model.init(k, m, a)["params"], jax.random.key(0), map_tokens, agents)
 
 
 def fast_init(model: SmartPolicy, seed: int, map_tokens: MapTokens, agents: AgentInputs) -> dict:

@@ -42,7 +42,7 @@ from decompgail_jax.data import scene as scene_lib
 from decompgail_jax.errors import UserError
 from decompgail_jax.models import discriminator as disc_lib
 from decompgail_jax.models.map_encoder import MapFeatures
-from decompgail_jax.models.policy import SmartPolicy, agent_inputs
+from decompgail_jax.models.policy import SmartPolicy, agent_inputs, param_shapes
 from decompgail_jax.models.presets import ModelConfig
 from decompgail_jax.rl import gae as gae_lib
 from decompgail_jax.rl import gail_batch as gb
@@ -243,7 +243,7 @@ def stage_specs(spec: GailSpec) -> tuple[GailSpec, GailSpec, GailSpec]:
 @functools.lru_cache(maxsize=16)
 def _stage_fn(stage: str, spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile: bool):
   rep, data = mesh_lib.replicated(mesh), mesh_lib.batch_sharded(mesh)
-  opts = compiler_options(fast_compile)
+  opts = compiler_options(fast_compile)  # the disc and policy stages train: XLA's default level
   if stage == "collect":
     def collect_stage(params, batch, table, key, step):
       return collect(params, batch, table, iteration_keys(key, step)[0], spec=spec)
@@ -436,7 +436,7 @@ def initial_state(config, spec: GailSpec, init: str | None, table, vocab_hash: s
   model = SmartPolicy(spec.model)
   disc = disc_lib.make_discriminator(spec.disc)
   mt, mf, inp = template_inputs(config, table, spec.model.hidden_dim)
-  p_shapes = jax.eval_shape(lambda k, m, a: model.init(k, m, a)["params"], jax.random.key(0), mt, inp)
+  p_shapes = param_shapes(model, mt, inp)
   d_shapes = disc_lib.param_shapes(disc, mf, inp)
   key = jax.random.key(int(config.gail.seed))
   abstract = jax.eval_shape(lambda p, d, k: init_state(p, d, spec, k), p_shapes, d_shapes, key)
