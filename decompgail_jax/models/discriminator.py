@@ -34,7 +34,7 @@ import jax.numpy as jnp
 from decompgail_jax.models.agent_decoder import AgentInputs
 from decompgail_jax.models.graph import nearest, rel_pose
 from decompgail_jax.models.layers import (FourierEmbedding, GraphAttention, MLPEmbedding, MLPLayer, emb_init,
-                                          gather_standardized, numpy_init, standardize)
+                                          gather_standardized, numpy_init, rel_pose_table, standardize)
 from decompgail_jax.models.map_encoder import MapFeatures
 
 KINDS = ("decomposed", "ps_gail")
@@ -52,6 +52,9 @@ class DiscConfig:
   time_window: temporal attention reach (tokens); pl2a_radius / k_map_agent: map->agent edges.
   a2a_radius / k_neighbours: the neighbour set (interaction pairs, or PS-GAIL's agent-agent
   edges): the k nearest valid agents within the radius; k_neighbours <= 0 means all of them.
+  rel_table_points / temporal_max_dist: as the policy's ModelConfig: the relative-pose (edge)
+  embeddings read from 1024-point tables by cubic Hermite interpolation, 0 evaluates them per
+  edge. They are most of the discriminator update's flops; same parameters either way.
   """
   kind: str = "decomposed"
   hidden_dim: int = 128
@@ -69,10 +72,16 @@ class DiscConfig:
   a2a_radius: float = 60.0
   k_neighbours: int = 0
   num_agent_types: int = 3
+  rel_table_points: int = 1024
+  temporal_max_dist: float = 150.0
 
   def __post_init__(self):
     if self.kind not in KINDS:
       raise ValueError(f"disc.kind={self.kind!r} is not one of {KINDS}")
+
+  def rel_table(self, max_dist: float, steps: int = 0) -> tuple:
+    """`layers.rel_pose_table` at `rel_table_points`."""
+    return rel_pose_table(self.rel_table_points, max_dist, steps)
 
   @classmethod
   def from_config(cls, cfg) -> "DiscConfig":
@@ -194,9 +203,9 @@ class DecomposedDiscriminator(nn.Module):
     c = self.cfg
     H, F = c.hidden_dim, c.num_freq_bands
     self.node = NodeEmbedding(c, name="node_emb")
-    self.r_t_emb = FourierEmbedding(H, 4, F, name="r_temporal")
-    self.r_m_emb = FourierEmbedding(H, 3, F, name="r_map_agent")
-    self.r_pair_emb = FourierEmbedding(H, 3, F, name="r_pair")
+    self.r_t_emb = FourierEmbedding(H, 4, F, c.rel_table(c.temporal_max_dist, c.time_window), name="r_temporal")
+    self.r_m_emb = FourierEmbedding(H, 3, F, c.rel_table(c.pl2a_radius), name="r_map_agent")
+    self.r_pair_emb = FourierEmbedding(H, 3, F, c.rel_table(c.a2a_radius), name="r_pair")
     self.t_attn = [_attn(c, False, f"temporal_attn_{l}") for l in range(c.num_temporal_layers)]
     self.m_attn = [_attn(c, True, f"map_agent_attn_{l}") for l in range(c.num_map_layers)]
     self.scene_head = MLPLayer(c.mlp_width, 1, name="scene_head")
@@ -243,9 +252,9 @@ class PSGailDiscriminator(nn.Module):
     c = self.cfg
     H, F = c.hidden_dim, c.num_freq_bands
     self.node = NodeEmbedding(c, name="node_emb")
-    self.r_t_emb = FourierEmbedding(H, 4, F, name="r_temporal")
-    self.r_m_emb = FourierEmbedding(H, 3, F, name="r_map_agent")
-    self.r_a_emb = FourierEmbedding(H, 3, F, name="r_agent_agent")
+    self.r_t_emb = FourierEmbedding(H, 4, F, c.rel_table(c.temporal_max_dist, c.time_window), name="r_temporal")
+    self.r_m_emb = FourierEmbedding(H, 3, F, c.rel_table(c.pl2a_radius), name="r_map_agent")
+    self.r_a_emb = FourierEmbedding(H, 3, F, c.rel_table(c.a2a_radius), name="r_agent_agent")
     self.t_attn = [_attn(c, False, f"temporal_attn_{l}") for l in range(c.num_blocks)]
     self.m_attn = [_attn(c, True, f"map_agent_attn_{l}") for l in range(c.num_blocks)]
     self.a_attn = [_attn(c, False, f"agent_agent_attn_{l}") for l in range(c.num_blocks)]

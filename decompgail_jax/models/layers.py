@@ -171,6 +171,20 @@ class TableAxis:
       raise ValueError(f"TableAxis needs hi > lo and n >= 2, got {self}")
 
 
+def rel_pose_table(points: int, max_dist: float, steps: int = 0) -> tuple:
+  """The `FourierEmbedding.table` of a relative-pose embedding with `points` grid points per input:
+  [distance in [0, max_dist], signed angle, heading difference] (+ the step difference -steps .. -1,
+  exactly), or () for exact per-edge evaluation (points <= 0)."""
+  if points <= 0:
+    return ()
+  axes = (TableAxis(0.0, max_dist, points), TableAxis(-math.pi, math.pi, points),
+          TableAxis(-math.pi, math.pi, points))
+  if steps:
+    w = max(steps, 2)
+    axes += (TableAxis(-float(w), -1.0, w),)
+  return axes
+
+
 def hermite_lookup(axis: TableAxis, fn, x):
   """fn: rows [N] -> [N, H], a (piecewise) smooth function of each scalar; returns fn(x) [N, H], interpolated.
 

@@ -7,11 +7,10 @@ sources inside the radius (masked), so memory is O(A x T x K).
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import ml_collections
 
-from decompgail_jax.models.layers import TableAxis
+from decompgail_jax.models.layers import rel_pose_table
 
 PRESETS = {
     # name: (hidden, heads, head_dim, map layers, agent blocks, pl2pl, pl2a, a2a radius (m), window tokens,
@@ -74,17 +73,8 @@ class ModelConfig:
   temporal_max_dist: float = 150.0
 
   def rel_table(self, max_dist: float, steps: int = 0) -> tuple:
-    """The `FourierEmbedding.table` of a relative-pose embedding: [distance in [0, max_dist],
-    signed angle, heading difference] (+ the step difference -steps .. -1, exactly), or () for exact
-    per-edge evaluation (rel_table_points = 0)."""
-    n = self.rel_table_points
-    if n <= 0:
-      return ()
-    axes = (TableAxis(0.0, max_dist, n), TableAxis(-math.pi, math.pi, n), TableAxis(-math.pi, math.pi, n))
-    if steps:
-      w = max(steps, 2)
-      axes += (TableAxis(-float(w), -1.0, w),)
-    return axes
+    """`layers.rel_pose_table` at this model's `rel_table_points`."""
+    return rel_pose_table(self.rel_table_points, max_dist, steps)
 
   @classmethod
   def from_config(cls, cfg) -> "ModelConfig":
