@@ -39,7 +39,10 @@ def get_config(arg=None):
   # Evaluation: scenes of the validation split and rollouts per scene (WOSAC: 32).
   c.eval_scenes = 2 if quick else 16
   c.num_rollouts = 32
-  c.rollout_batch = 2 if quick else 4
+  c.rollout_batch = 2  # scenes per rollout call (on 2 CPU cores 2 ran faster per scene than 4 or 1)
+  # Jobs at once, in threads: the fine-tunes (each with its evaluation) and the evaluations' rollout
+  # batches. One XLA program leaves ~30-40 % of 2 CPU cores idle; two at once fill them (README).
+  c.parallel = 2
   # XLA optimisation level 0 for the demo's own rollouts (evaluation and figures): faster compiles.
   c.fast_compile = False
   # Threads compiling the evaluation rollouts, the fine-tunes' stages and the figures' program in the
@@ -82,7 +85,7 @@ def get_config(arg=None):
     c.model_overrides = ["model.num_agent_layers=1", "model.num_map_layers=1"]
     c.eval_scenes = 2
     c.num_rollouts = 2
-    c.rollout_batch = 2
+    c.rollout_batch = 1  # two batches: the threaded path (parallel = 2) runs
     c.fast_compile = True
     c.compile_ahead = 1  # tests/test_demo_pipeline.py checks what it compiles
     c.bc_steps = 2

@@ -12,8 +12,11 @@
 """
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import os
+import signal
+import threading
 import time
 
 from decompgail_jax.cli.common import make_parser, run
@@ -40,11 +43,13 @@ def main(argv) -> int:
     cfg.lock()
   timings = {}
   t_all = time.time()
+  lock = threading.Lock()
 
-  def timed(name, fn, *args):
+  def timed(name, fn, *args):  # thread-safe: concurrent fine-tunes add their times too
     t0 = time.time()
     out = fn(*args)
-    timings[name] = timings.get(name, 0.0) + time.time() - t0
+    with lock:
+      timings[name] = timings.get(name, 0.0) + time.time() - t0
     return out
 
   paths = timed("synthetic data", pl.ensure_data, cfg)
@@ -57,6 +62,8 @@ def main(argv) -> int:
   if workers == -1:
     import jax
     workers = 0 if jax.default_backend() == "cpu" else 1
+  if int(cfg.parallel) < 1:
+    raise UserError(f"parallel={cfg.parallel}: must be >= 1 (jobs at once)")
   ahead = pl.compile_ahead(cfg, bc_cfg, seeds[0], workers) if workers > 0 else None
   try:
     return _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all)
@@ -104,7 +111,8 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
       model = SmartPolicy(ModelConfig.from_config(bc_cfg.model))
       table = agent_tok.vocab_table(load_vocabulary(bc_cfg.tokens))
       return pl.policy_rollouts(model, params_fn(), table, scenes, int(cfg.num_rollouts), int(cfg.seed) + 17,
-                                int(cfg.rollout_batch), fast_compile=bool(cfg.fast_compile))
+                                int(cfg.rollout_batch), fast_compile=bool(cfg.fast_compile),
+                                threads=int(cfg.parallel))
     return timed("evaluate", cached_eval, name, make, source)
 
   def bc_params():
@@ -113,19 +121,25 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
 
   bc_eval = policy_eval("bc", bc_params, {"bc_updates": int(cfg.bc_steps)})
 
-  def fine_tune(name, spec, seed):
+  def fine_tune(name, spec, seed, stop):
     wait(f"fine-tune {name}")
-    return pl.train_gail(cfg, name, spec, seed, bc_dir)
+    return pl.train_gail(cfg, name, spec, seed, bc_dir, stop)
 
+  def job(name, spec, seed, stop=None):  # a fine-tune and its evaluation
+    wd, params = timed(f"fine-tune {name}", fine_tune, name, spec, seed, stop)
+    return wd, policy_eval(f"{pl.run_slug(name)}_seed{seed}", lambda: params,
+                           {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)})
+
+  jobs = [(name, spec, seed) for name, spec in cfg.methods.items() for seed in seeds]
+  t0 = time.time()
+  results = _run_jobs(job, jobs, int(cfg.parallel))
+  timings["fine-tunes and their evaluations, wall"] = time.time() - t0
   runs, logs, last_dirs = {}, {}, {}
-  for name, spec in cfg.methods.items():
-    runs[name] = []
-    for seed in seeds:
-      wd, params = timed(f"fine-tune {name}", fine_tune, name, spec, seed)
-      last_dirs.setdefault(name, wd)
-      runs[name].append(policy_eval(f"{pl.run_slug(name)}_seed{seed}", lambda p=params: p,
-                                    {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)}))
-    from decompgail_jax.viz.figures import read_jsonl
+  for (name, _, _), (wd, ev) in zip(jobs, results):
+    runs.setdefault(name, []).append(ev)
+    last_dirs.setdefault(name, wd)
+  from decompgail_jax.viz.figures import read_jsonl
+  for name in runs:
     logs[name] = read_jsonl(os.path.join(last_dirs[name], "metrics.jsonl"))
 
   fig_dir = os.path.join(cfg.workdir, "figures")
@@ -151,6 +165,30 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
   start = text.find("## Realism")
   print(text[start:text.find("## Training stability")] if start >= 0 else text)
   return 0
+
+
+def _run_jobs(job, jobs: list, parallel: int) -> list:
+  """job(*j, stop) for every j in `jobs`, `parallel` at a time in threads; results in `jobs`' order.
+
+  One XLA program leaves ~30-40 % of 2 CPU cores idle (its ops run one after another), so two
+  independent fine-tunes at once finish sooner than one after the other (README). SIGTERM / SIGINT
+  reach every job through one shared `StopSignals` (each checkpoints and stops); the first job that
+  fails stops the others the same way and its error is raised."""
+  if parallel <= 1 or len(jobs) <= 1:
+    return [job(*j) for j in jobs]
+  from decompgail_jax.train.bc import StopSignals
+  stop = StopSignals()
+  first_error = None
+  with stop, concurrent.futures.ThreadPoolExecutor(min(parallel, len(jobs)), thread_name_prefix="job") as pool:
+    futures = [pool.submit(job, *j, stop) for j in jobs]
+    for f in concurrent.futures.as_completed(futures):
+      if f.exception() is not None and first_error is None:
+        first_error = f.exception()
+        if stop.received is None:
+          stop.received = int(signal.SIGTERM)  # the other jobs checkpoint and stop
+  if first_error is not None:
+    raise first_error
+  return [f.result() for f in futures]
 
 
 if __name__ == "__main__":

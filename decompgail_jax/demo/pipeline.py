@@ -157,8 +157,12 @@ def precompile_policy_rollouts(config, num_rollouts: int, batch: int, fast_compi
 
 
 def policy_rollouts(model, params, table, scenes, num_rollouts: int, seed: int, batch: int, rollout_cfg=None,
-                    fast_compile: bool = False):
-  """`num_rollouts` closed-loop rollouts per scene of a policy, as metrics `Rollouts` per scene."""
+                    fast_compile: bool = False, threads: int = 1):
+  """`num_rollouts` closed-loop rollouts per scene of a policy, as metrics `Rollouts` per scene.
+
+  threads: scene batches run this many at a time (one compiled program; the same rollouts, since a
+  scene's key is its own)."""
+  import concurrent.futures
   import jax
   from decompgail_jax.data.loader import stack_scenes
   from decompgail_jax.metrics.wosac import Rollouts
@@ -170,17 +174,20 @@ def policy_rollouts(model, params, table, scenes, num_rollouts: int, seed: int, 
   # restored checkpoint's on the device (SingleDeviceSharding), and jit compiles once per input sharding.
   params = jax.device_put(params, jax.local_devices()[0])
   key = jax.random.key(seed)
-  per = []
-  for i in range(0, len(scenes), batch):
+
+  def one(i):
     chunk = list(scenes[i:i + batch])
     n = len(chunk)
     chunk += [chunk[-1]] * (batch - n)  # pad the last batch (results dropped) so one compile serves all
     sb = stack_scenes(chunk)
-    out = fn(params, sb, sim.scene_keys(key, sb.scenario_index), table)
-    out = jax.device_get(out)
-    for k in range(n):
-      per.append(Rollouts(x=out.x[k], y=out.y[k], z=out.z[k], heading=out.heading_10hz[k]))
-  return per
+    out = jax.device_get(fn(params, sb, sim.scene_keys(key, sb.scenario_index), table))
+    return [Rollouts(x=out.x[k], y=out.y[k], z=out.z[k], heading=out.heading_10hz[k]) for k in range(n)]
+
+  starts = range(0, len(scenes), batch)
+  if threads <= 1 or len(starts) <= 1:
+    return [r for i in starts for r in one(i)]
+  with concurrent.futures.ThreadPoolExecutor(min(threads, len(starts)), thread_name_prefix="rollouts") as pool:
+    return [r for part in pool.map(one, starts) for r in part]
 
 
 # -- compiling ahead ----------------------------------------------------------------------------------
@@ -237,12 +244,15 @@ def gail_config(cfg: ml_collections.ConfigDict, spec: str, seed: int):
       f"gail.eval_num_scenes={int(cfg.gail_eval_scenes)}", f"gail.seed={int(seed)}"] + list(cfg.gail_overrides))
 
 
-def train_gail(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, bc_workdir: str):
-  """Fine-tunes (or resumes) one method and seed; returns (workdir, the final policy params)."""
+def train_gail(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, bc_workdir: str, stop=None):
+  """Fine-tunes (or resumes) one method and seed; returns (workdir, the final policy params).
+
+  stop: a `StopSignals` shared with the main thread when this runs in a worker thread."""
   from decompgail_jax.train import gail
   workdir = os.path.join(cfg.workdir, run_slug(name), f"seed{seed}")
   t0 = time.time()
-  res = gail.train_and_evaluate(gail_config(cfg, spec, seed), workdir, init=bc_workdir)
+  res = gail.train_and_evaluate(gail_config(cfg, spec, seed), workdir, init=bc_workdir, stop=stop,
+                                desc=f"{name} seed {seed}")
   if res.stopped_by is not None:
     raise UserError(f"{workdir}: fine-tuning was stopped by signal {res.stopped_by}; rerun bin/demo to resume")
   log(f"{name} seed {seed}: {res.iteration} iterations ({time.time() - t0:.0f} s) -> {workdir}")

@@ -454,8 +454,8 @@ def initial_state(config, spec: GailSpec, init: str | None, table, vocab_hash: s
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, init: str | None = None,
                        mesh: jax.sharding.Mesh | None = None, stop: StopSignals | None = None,
-                       max_iterations: int | None = None) -> GailResult:
-  """Fine-tunes (or resumes) in `workdir`: checkpoints, metrics.jsonl, tb/ and a progress bar.
+                       max_iterations: int | None = None, desc: str = "gail") -> GailResult:
+  """Fine-tunes (or resumes) in `workdir`: checkpoints, metrics.jsonl, tb/ and a progress bar (`desc`).
 
   init: a BC workdir / checkpoint dir (needed unless `workdir` already has a checkpoint, which
   wins). max_iterations: stop (with a checkpoint) after this many iterations of this call."""
@@ -482,12 +482,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, init: st
       if not init:
         raise UserError(f"{workdir}: no GAIL checkpoint to resume; pass --init BC_WORKDIR to start from BC")
       state, _ = initial_state(config, spec, init, table, vocab.content_hash, mesh)
-    return _loop(config, spec, state, table, ckpt, mesh, workdir, stop, max_iterations, SceneLoader)
+    return _loop(config, spec, state, table, ckpt, mesh, workdir, stop, max_iterations, SceneLoader, desc)
   finally:
     ckpt.close()
 
 
-def _loop(config, spec, state, table, ckpt, mesh, workdir, stop, max_iterations, SceneLoader) -> GailResult:
+def _loop(config, spec, state, table, ckpt, mesh, workdir, stop, max_iterations, SceneLoader, desc) -> GailResult:
   g = config.gail
   it = int(jax.device_get(state.step))
   num = int(g.num_iterations)
@@ -501,7 +501,7 @@ def _loop(config, spec, state, table, ckpt, mesh, workdir, stop, max_iterations,
   if int(g.eval_every) > 0 and g.eval_cache:
     eval_scenes = load_eval_scenes(g.eval_cache, int(g.eval_num_scenes), int(g.eval_batch))
   eval_rcfg = RolloutConfig.from_config(config.eval_rollout)
-  logger = metrics_log.MetricsLogger(workdir, num, it, tensorboard=g.tensorboard, progress=g.progress, desc="gail")
+  logger = metrics_log.MetricsLogger(workdir, num, it, tensorboard=g.tensorboard, progress=g.progress, desc=desc)
   stop = StopSignals() if stop is None else stop
   stopped_by, last = None, {}
   batches = iter(loader)
