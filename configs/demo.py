@@ -40,9 +40,11 @@ def get_config(arg=None):
   c.eval_scenes = 2 if quick else 16
   c.num_rollouts = 32
   c.rollout_batch = 2  # scenes per rollout call (on 2 CPU cores 2 ran faster per scene than 4 or 1)
-  # Jobs at once, in threads: the fine-tunes (each with its evaluation) and the evaluations' rollout
-  # batches. One XLA program leaves ~30-40 % of 2 CPU cores idle; two at once fill them (README).
-  c.parallel = 2
+  # Threads. One XLA program leaves ~30-40 % of 2 CPU cores idle (its ops run one after another), so
+  # independent work runs at once (README): `parallel` jobs (BC's evaluation, and each fine-tune with
+  # its evaluation), `rollout_threads` rollout batches of an evaluation. 1: one at a time.
+  c.parallel = 3
+  c.rollout_threads = 2
   # XLA optimisation level 0 for the demo's own rollouts (evaluation and figures): faster compiles.
   c.fast_compile = False
   # Threads compiling the evaluation rollouts, the fine-tunes' stages and the figures' program in the

@@ -240,7 +240,8 @@ def gail_config(cfg: ml_collections.ConfigDict, spec: str, seed: int):
   return load_config(f"{path}:{cfg.cache_root}{',' + variant if variant else ''}",
                      list(cfg.data_overrides) + list(cfg.model_overrides) + [
       f"gail.num_iterations={int(cfg.gail_iterations)}", f"gail.eval_every={int(cfg.gail_eval_every)}",
-      f"gail.global_batch={int(cfg.gail_batch)}", f"gail.eval_batch={int(cfg.gail_eval_scenes)}",
+      f"gail.global_batch={int(cfg.gail_batch)}",
+      f"gail.eval_batch={min(int(cfg.rollout_batch), int(cfg.gail_eval_scenes))}",
       f"gail.eval_num_scenes={int(cfg.gail_eval_scenes)}", f"gail.seed={int(seed)}"] + list(cfg.gail_overrides))
 
 
