@@ -14,9 +14,10 @@ import ml_collections
 
 
 def get_config(arg=None):
-  if arg not in (None, "", "quick", "smoke"):
-    raise ValueError(f"unknown demo variant {arg!r} (choose from quick, smoke)")
+  if arg not in (None, "", "quick", "smoke", "long"):
+    raise ValueError(f"unknown demo variant {arg!r} (choose from quick, smoke, long)")
   quick = arg == "quick"
+  long = arg == "long"
   c = ml_collections.ConfigDict()
   c.workdir = "runs/demo"
   c.data_root = "data/synthetic"
@@ -40,10 +41,8 @@ def get_config(arg=None):
   c.eval_scenes = 2 if quick else 16
   c.num_rollouts = 32
   c.rollout_batch = 2  # scenes per rollout call (on 2 CPU cores 2 ran faster per scene than 4 or 1)
-  # Threads. One XLA program leaves ~30-40 % of 2 CPU cores idle (its ops run one after another), so
-  # independent work runs at once (README): `parallel` jobs (BC's evaluation, and each fine-tune with
-  # its evaluation), `rollout_threads` rollout batches of an evaluation. 1: one at a time.
-  c.parallel = 3
+  # Rollout batches of an evaluation run this many at a time, in threads: one rollout program keeps
+  # 2 CPU cores only ~60 % busy (bin/benchmark rollout_threads, README). 1: one after another.
   c.rollout_threads = 2
   # XLA optimisation level 0 for the demo's own rollouts (evaluation and figures): faster compiles.
   c.fast_compile = False
@@ -53,7 +52,7 @@ def get_config(arg=None):
   # the background slowed BC as much as it saved later (README).
   c.compile_ahead = -1
   # BC pretraining of the nano preset; bc_eval: a validation loss at the last update.
-  c.bc_steps = 10 if quick else 150
+  c.bc_steps = 10 if quick else 150 if long else 120
   c.bc_batch = 4
   c.bc_eval = not quick  # the report does not read it; --quick saves its compile
   c.bc_overrides = []  # more overrides of configs/bc_nano.py (its train section)
@@ -67,10 +66,10 @@ def get_config(arg=None):
   # Optimised XLA for the iteration: level 0 (gail.fast_compile) compiles its three stages somewhat
   # faster but makes every iteration slower, a net loss on 2 CPU cores after a few iterations.
   c.gail_overrides = []
-  c.gail_iterations = 2 if quick else 20
+  c.gail_iterations = 2 if quick else 20 if long else 16
   # 0: no meta-metric during fine-tuning (Figure 3's right panel empty; --quick: its 2 iterations would
   # give one point, for another rollout and metrics compile)
-  c.gail_eval_every = 0 if quick else 5
+  c.gail_eval_every = 0 if quick else 5 if long else 4
   c.gail_eval_scenes = 2 if quick else 4
   c.figure_scenes = 1 if quick else 2
   if arg == "smoke":

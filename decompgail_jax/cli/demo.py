@@ -12,11 +12,8 @@
 """
 from __future__ import annotations
 
-import concurrent.futures
 import json
 import os
-import signal
-import threading
 import time
 
 from decompgail_jax.cli.common import make_parser, run
@@ -43,13 +40,11 @@ def main(argv) -> int:
     cfg.lock()
   timings = {}
   t_all = time.time()
-  lock = threading.Lock()
 
-  def timed(name, fn, *args):  # thread-safe: concurrent fine-tunes add their times too
+  def timed(name, fn, *args):
     t0 = time.time()
     out = fn(*args)
-    with lock:
-      timings[name] = timings.get(name, 0.0) + time.time() - t0
+    timings[name] = timings.get(name, 0.0) + time.time() - t0
     return out
 
   paths = timed("synthetic data", pl.ensure_data, cfg)
@@ -62,9 +57,8 @@ def main(argv) -> int:
   if workers == -1:
     import jax
     workers = 0 if jax.default_backend() == "cpu" else 1
-  for field in ("parallel", "rollout_threads"):
-    if int(cfg[field]) < 1:
-      raise UserError(f"{field}={cfg[field]}: must be >= 1 (threads)")
+  if int(cfg.rollout_threads) < 1:
+    raise UserError(f"rollout_threads={cfg.rollout_threads}: must be >= 1")
   ahead = pl.compile_ahead(cfg, bc_cfg, seeds[0], workers) if workers > 0 else None
   try:
     return _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all)
@@ -120,47 +114,33 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
     from decompgail_jax.train import checkpointing
     return checkpointing.restore_params(bc_dir, "latest")
 
-  def fine_tune(name, spec, seed, stop):
+  bc_eval = policy_eval("bc", bc_params, {"bc_updates": int(cfg.bc_steps)})
+
+  def fine_tune(name, spec, seed):
     wait(f"fine-tune {name}")
-    return pl.train_gail(cfg, name, spec, seed, bc_dir, stop)
+    return pl.train_gail(cfg, name, spec, seed, bc_dir)
 
-  fig_dir = os.path.join(cfg.workdir, "figures")
-  k = int(cfg.figure_scenes)
-
-  def method_job(name, spec, seed):  # a fine-tune, its evaluation (and for DecompGAIL the figures' rollouts)
-    def task(stop=None):
-      wd, params = timed(f"fine-tune {name}", fine_tune, name, spec, seed, stop)
-      ev = policy_eval(f"{pl.run_slug(name)}_seed{seed}", lambda: params,
-                       {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)})
-      npz = None
-      if name == "DecompGAIL" and seed == seeds[0]:
-        timed("figures", wait, "score rollouts")
-        npz = timed("figures", pl.ensure_score_rollouts, wd, scenes[:k], ids[:k], int(cfg.seed),
-                    os.path.join(fig_dir, "decompgail_scores.npz"),
-                    {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)}, bool(cfg.fast_compile))
-      return wd, ev, npz
-    return task
-
-  # BC's evaluation and every fine-tune (each needs only the BC checkpoint) as independent jobs.
-  jobs = [(name, seed) for name in cfg.methods for seed in seeds]
-  tasks = [lambda stop=None: policy_eval("bc", bc_params, {"bc_updates": int(cfg.bc_steps)})]
-  tasks += [method_job(name, cfg.methods[name], seed) for name, seed in jobs]
-  t0 = time.time()
-  bc_eval, *results = _run_jobs(tasks, int(cfg.parallel))
-  timings["BC evaluation, fine-tunes and their evaluations (wall)"] = time.time() - t0
-  runs, logs, last_dirs, npz = {}, {}, {}, None
-  for (name, _), (wd, ev, score_npz) in zip(jobs, results):
-    runs.setdefault(name, []).append(ev)
-    last_dirs.setdefault(name, wd)
-    npz = npz or score_npz
-  from decompgail_jax.viz.figures import read_jsonl
-  for name in runs:
+  runs, logs, last_dirs = {}, {}, {}
+  for name, spec in cfg.methods.items():
+    runs[name] = []
+    for seed in seeds:
+      wd, params = timed(f"fine-tune {name}", fine_tune, name, spec, seed)
+      last_dirs.setdefault(name, wd)
+      runs[name].append(policy_eval(f"{pl.run_slug(name)}_seed{seed}", lambda p=params: p,
+                                    {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)}))
+    from decompgail_jax.viz.figures import read_jsonl
     logs[name] = read_jsonl(os.path.join(last_dirs[name], "metrics.jsonl"))
 
+  fig_dir = os.path.join(cfg.workdir, "figures")
   figures = {}
   from decompgail_jax.viz.figures import stability_figure
   figures["stability"] = timed("figures", stability_figure, logs, os.path.join(fig_dir, "stability.png"))
-  if npz is not None:
+  if "DecompGAIL" in last_dirs:
+    k = int(cfg.figure_scenes)
+    timed("figures", wait, "score rollouts")
+    npz = timed("figures", pl.ensure_score_rollouts, last_dirs["DecompGAIL"], scenes[:k], ids[:k], int(cfg.seed),
+                os.path.join(fig_dir, "decompgail_scores.npz"),
+                {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)}, bool(cfg.fast_compile))
     figures.update(timed("figures", pl.render_score_figures, npz, paths["val"], fig_dir))
   timings["total"] = time.time() - t_all
   settings = {"argv": ["bin/demo"] + list(argv), "seeds": seeds, "validation scenes": len(ids),
@@ -174,31 +154,6 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
   start = text.find("## Realism")
   print(text[start:text.find("## Training stability")] if start >= 0 else text)
   return 0
-
-
-def _run_jobs(tasks: list, parallel: int) -> list:
-  """task(stop) for every task, `parallel` at a time in threads (task() in this thread when 1);
-  their results in `tasks`' order.
-
-  One XLA program leaves ~30-40 % of 2 CPU cores idle (its ops run one after another), so
-  independent fine-tunes at once finish sooner than one after the other (README). SIGTERM / SIGINT
-  reach every task through one shared `StopSignals` (each fine-tune checkpoints and stops); the
-  first task that fails stops the others the same way and its error is raised."""
-  if parallel <= 1 or len(tasks) <= 1:
-    return [t() for t in tasks]
-  from decompgail_jax.train.bc import StopSignals
-  stop = StopSignals()
-  first_error = None
-  with stop, concurrent.futures.ThreadPoolExecutor(min(parallel, len(tasks)), thread_name_prefix="job") as pool:
-    futures = [pool.submit(t, stop) for t in tasks]
-    for f in concurrent.futures.as_completed(futures):
-      if f.exception() is not None and first_error is None:
-        first_error = f.exception()
-        if stop.received is None:
-          stop.received = int(signal.SIGTERM)  # the other fine-tunes checkpoint and stop
-  if first_error is not None:
-    raise first_error
-  return [f.result() for f in futures]
 
 
 if __name__ == "__main__":

@@ -160,13 +160,13 @@ def policy_rollouts(model, params, table, scenes, num_rollouts: int, seed: int, 
                     fast_compile: bool = False, threads: int = 1):
   """`num_rollouts` closed-loop rollouts per scene of a policy, as metrics `Rollouts` per scene.
 
-  threads: scene batches run this many at a time (one compiled program; the same rollouts, since a
-  scene's key is its own)."""
-  import concurrent.futures
+  threads: scene batches run this many at a time (`sim.batches.map_batches`; one compiled program,
+  and the same rollouts, since a scene's key is its own)."""
   import jax
   from decompgail_jax.data.loader import stack_scenes
   from decompgail_jax.metrics.wosac import Rollouts
   from decompgail_jax.sim import rollout as sim
+  from decompgail_jax.sim.batches import map_batches
   from decompgail_jax.sim.config import RolloutConfig
   rcfg = rollout_cfg or RolloutConfig(num_rollouts=num_rollouts)
   fn = _rollout_fn(model, rcfg, bool(fast_compile))
@@ -175,19 +175,12 @@ def policy_rollouts(model, params, table, scenes, num_rollouts: int, seed: int, 
   params = jax.device_put(params, jax.local_devices()[0])
   key = jax.random.key(seed)
 
-  def one(i):
-    chunk = list(scenes[i:i + batch])
-    n = len(chunk)
-    chunk += [chunk[-1]] * (batch - n)  # pad the last batch (results dropped) so one compile serves all
+  def run(chunk):
     sb = stack_scenes(chunk)
     out = jax.device_get(fn(params, sb, sim.scene_keys(key, sb.scenario_index), table))
-    return [Rollouts(x=out.x[k], y=out.y[k], z=out.z[k], heading=out.heading_10hz[k]) for k in range(n)]
+    return [Rollouts(x=out.x[k], y=out.y[k], z=out.z[k], heading=out.heading_10hz[k]) for k in range(len(chunk))]
 
-  starts = range(0, len(scenes), batch)
-  if threads <= 1 or len(starts) <= 1:
-    return [r for i in starts for r in one(i)]
-  with concurrent.futures.ThreadPoolExecutor(min(threads, len(starts)), thread_name_prefix="rollouts") as pool:
-    return [r for part in pool.map(one, starts) for r in part]
+  return map_batches(run, scenes, batch, threads)
 
 
 # -- compiling ahead ----------------------------------------------------------------------------------
@@ -242,18 +235,16 @@ def gail_config(cfg: ml_collections.ConfigDict, spec: str, seed: int):
       f"gail.num_iterations={int(cfg.gail_iterations)}", f"gail.eval_every={int(cfg.gail_eval_every)}",
       f"gail.global_batch={int(cfg.gail_batch)}",
       f"gail.eval_batch={min(int(cfg.rollout_batch), int(cfg.gail_eval_scenes))}",
+      f"gail.eval_threads={int(cfg.rollout_threads)}",
       f"gail.eval_num_scenes={int(cfg.gail_eval_scenes)}", f"gail.seed={int(seed)}"] + list(cfg.gail_overrides))
 
 
-def train_gail(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, bc_workdir: str, stop=None):
-  """Fine-tunes (or resumes) one method and seed; returns (workdir, the final policy params).
-
-  stop: a `StopSignals` shared with the main thread when this runs in a worker thread."""
+def train_gail(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, bc_workdir: str):
+  """Fine-tunes (or resumes) one method and seed; returns (workdir, the final policy params)."""
   from decompgail_jax.train import gail
   workdir = os.path.join(cfg.workdir, run_slug(name), f"seed{seed}")
   t0 = time.time()
-  res = gail.train_and_evaluate(gail_config(cfg, spec, seed), workdir, init=bc_workdir, stop=stop,
-                                desc=f"{name} seed {seed}")
+  res = gail.train_and_evaluate(gail_config(cfg, spec, seed), workdir, init=bc_workdir, desc=f"{name} seed {seed}")
   if res.stopped_by is not None:
     raise UserError(f"{workdir}: fine-tuning was stopped by signal {res.stopped_by}; rerun bin/demo to resume")
   log(f"{name} seed {seed}: {res.iteration} iterations ({time.time() - t0:.0f} s) -> {workdir}")

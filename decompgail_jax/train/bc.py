@@ -172,16 +172,13 @@ class TrainingDivergedError(UserError):
 class StopSignals:
   """SIGTERM / SIGINT set a flag; the loop saves a checkpoint at the next update and returns.
 
-  A second SIGINT raises KeyboardInterrupt at once. Handlers are installed only from the main thread,
-  by its outermost `with`; loops in other threads that share the object (e.g. the demo's concurrent
-  fine-tunes) see the flag the main thread's handler sets.
+  A second SIGINT raises KeyboardInterrupt at once. Handlers are installed only from the main thread.
   """
 
   def __init__(self, signals=(signal.SIGTERM, signal.SIGINT)):
     self.signals = tuple(signals)
     self.received: int | None = None
     self._previous = {}
-    self._depth = 0  # the main thread's nesting of `with`
 
   def handler(self, signum, frame=None) -> None:
     if self.received is not None and signum == signal.SIGINT:
@@ -190,20 +187,14 @@ class StopSignals:
 
   def __enter__(self) -> "StopSignals":
     if threading.current_thread() is threading.main_thread():
-      if self._depth == 0:
-        for s in self.signals:
-          self._previous[s] = signal.signal(s, self.handler)
-      self._depth += 1
+      for s in self.signals:
+        self._previous[s] = signal.signal(s, self.handler)
     return self
 
   def __exit__(self, *exc) -> None:
-    if threading.current_thread() is not threading.main_thread():
-      return
-    self._depth -= 1
-    if self._depth == 0:
-      for s, prev in self._previous.items():
-        signal.signal(s, prev)
-      self._previous.clear()
+    for s, prev in self._previous.items():
+      signal.signal(s, prev)
+    self._previous.clear()
 
   def stop_requested(self) -> bool:
     """Agreed across processes (any process signalled -> all stop at the same update)."""

@@ -385,22 +385,24 @@ def load_eval_scenes(cache: str, num: int, batch: int) -> list:
 
 
 def evaluate_policy(params, spec_model: ModelConfig, rcfg: RolloutConfig, table, scenes: list, mesh, seed: int,
-                    batch: int) -> dict[str, float]:
-  """WOSAC metrics (JAX) of the policy's rollouts on `scenes`: {"eval/<field>": value}."""
+                    batch: int, threads: int = 1) -> dict[str, float]:
+  """WOSAC metrics (JAX) of the policy's rollouts on `scenes`: {"eval/<field>": value}.
+
+  threads: rollout batches at once (`sim.batches.map_batches`; the same rollouts either way)."""
   from decompgail_jax.metrics import evaluate as ev
   from decompgail_jax.metrics.wosac import Rollouts
+  from decompgail_jax.sim.batches import map_batches
   run = _eval_rollout_fn(spec_model, rcfg, mesh)
   n = mesh.size
   bs = max(n, (batch // n) * n)
   key = jax.random.key(seed)
-  rolls = []
-  for b0 in range(0, len(scenes), bs):
-    part = scenes[b0:b0 + bs]
-    part = part + [part[-1]] * (bs - len(part))
+
+  def one(part):
     sb = mesh_lib.shard_batch(jax.tree.map(lambda *a: np.stack(a), *part), mesh)
     out = jax.device_get(run(params, sb, rollout_lib.scene_keys(key, sb.scenario_index), table))
-    for i in range(min(bs, len(scenes) - b0)):
-      rolls.append(Rollouts(x=out.x[i], y=out.y[i], z=out.z[i], heading=out.heading_10hz[i]))
+    return [Rollouts(x=out.x[i], y=out.y[i], z=out.z[i], heading=out.heading_10hz[i]) for i in range(len(part))]
+
+  rolls = map_batches(one, scenes, bs, threads)
   res = ev.evaluate_rollouts(scenes, rolls, "2025", scenario_ids=[str(int(s.scenario_index)) for s in scenes])
   m = {f"eval/{k}": float(v) for k, v in res["aggregate"].items()}
   m.update({f"eval/{k}": float(v) for k, v in res["buckets"].items()})
@@ -521,7 +523,7 @@ def _loop(config, spec, state, table, ckpt, mesh, workdir, stop, max_iterations,
         eval_m = None
         if eval_scenes and (it % int(g.eval_every) == 0 or final):
           eval_m = evaluate_policy(state.policy_params, spec.model, eval_rcfg, table, eval_scenes, mesh,
-                                   int(g.eval_seed), int(g.eval_batch))
+                                   int(g.eval_seed), int(g.eval_batch), int(g.get("eval_threads", 1)))
           logger.write(it, eval_m)
           last.update(eval_m)
         if it % int(g.log_every) == 0 or final or stop_now:

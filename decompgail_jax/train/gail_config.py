@@ -51,6 +51,7 @@ def gail_section() -> ml_collections.ConfigDict:
       train_cache="", eval_cache="", seed=1234, init_step="best",
       global_batch=8,                 # scenes per iteration over all devices (the paper: 80)
       num_iterations=200, log_every=1, eval_every=50, eval_num_scenes=16, eval_batch=8, eval_seed=7,
+      eval_threads=1,                 # eval rollout batches at once (threads; sim.batches)
       checkpoint_every=50, keep=2, progress=True, tensorboard=True,
       fast_compile=False,             # XLA opt level 0 for the iteration (CPU smoke runs: faster compile)
       # reward / discriminator decomposition (Table 2 ablations)
