@@ -1,7 +1,8 @@
 """The demo study run by bin/demo (sizes for 2 CPU cores).
 
-  bin/demo                 # full study (about 34 min on 2 CPU cores with a cold XLA cache; the 25-min goal is not met)
+  bin/demo                 # full study (24.3 min on 2 CPU cores with a cold XLA cache, README)
   bin/demo --quick         # a first look (about 9 min on 2 cores with a cold XLA cache; the 5-min goal is not met)
+  bin/demo --config configs/demo.py:long   # the earlier, longer defaults: 150 BC updates, 20 iterations
   bin/demo --seeds 3       # fine-tunes repeated with 3 seeds, mean and std in the report
   bin/demo --config configs/demo.py:smoke workdir=/tmp/d data_root=/tmp/d/syn cache_root=/tmp/d/cache
                            # the smallest sizes: every stage and report section, a few iterations each
@@ -40,9 +41,10 @@ def get_config(arg=None):
   # Evaluation: scenes of the validation split and rollouts per scene (WOSAC: 32).
   c.eval_scenes = 2 if quick else 16
   c.num_rollouts = 32
-  c.rollout_batch = 2  # scenes per rollout call (on 2 CPU cores 2 ran faster per scene than 4 or 1)
+  c.rollout_batch = 2  # scenes per rollout call
   # Rollout batches of an evaluation run this many at a time, in threads: one rollout program keeps
-  # 2 CPU cores only ~60 % busy (bin/benchmark rollout_threads, README). 1: one after another.
+  # 2 CPU cores only ~60 % busy; 2 batches of 2 at once took 0.67 of the time of batches of 4 one
+  # after another (bin/benchmark rollout_threads, README). 1: one after another.
   c.rollout_threads = 2
   # XLA optimisation level 0 for the demo's own rollouts (evaluation and figures): faster compiles.
   c.fast_compile = False
