@@ -42,9 +42,9 @@ def get_config(arg=None):
   c.eval_scenes = 2 if quick else 16
   c.num_rollouts = 32
   c.rollout_batch = 2  # scenes per rollout call
-  # Rollout batches of an evaluation run this many at a time, in threads: one rollout program keeps
-  # 2 CPU cores only ~60 % busy; 2 batches of 2 at once took 0.67 of the time of batches of 4 one
-  # after another (bin/benchmark rollout_threads, README). 1: one after another.
+  # Rollout batches of an evaluation run this many at a time, in threads: one rollout program leaves
+  # part of 2 CPU cores idle; 2 batches of 2 at once took 0.67 of the time of batches of 4 one after
+  # another (bin/benchmark rollout_threads, README). 1: one after another.
   c.rollout_threads = 2
   # XLA optimisation level 0 for the demo's own rollouts (evaluation and figures): faster compiles.
   c.fast_compile = False

@@ -7,7 +7,8 @@ and calls at once (threads), the evidence for configs/demo.py's rollout_batch an
 For each batch size: one compiled rollout program (`make_rollout_fn`, as `demo.pipeline.policy_rollouts`
 builds it) over `--scenes` dummy scenes, run through `sim.batches.map_batches` at each thread count
 after a warm-up. The defaults are the demo's sizes (nano, 32 agents, 512 map tokens, 32 rollouts).
-The last lines give each setting's time against batch 1 on 1 thread, measured in the same run.
+The last lines give each setting's time against the first batch size on the first thread count,
+measured in the same run.
 """
 from __future__ import annotations
 

@@ -1,8 +1,8 @@
 """Scenes through a fixed-batch program, a few batches at a time.
 
-One XLA:CPU program runs its ops one after another and leaves part of the cores idle (on 2 cores a
-rollout program keeps them ~60 % busy), so two rollout batches in two threads finish sooner than one
-after the other: `bin/benchmark rollout_threads` (README). Training steps gain little that way.
+One XLA:CPU program runs its ops one after another and leaves part of the cores idle, so two
+rollout batches in two threads finish sooner than one after the other (on 2 cores in 0.67 of the
+time: `bin/benchmark rollout_threads`, README). Training steps gain little that way.
 
   per_scene = map_batches(lambda chunk: run(stack(chunk)), scenes, batch=2, threads=2)
 """
