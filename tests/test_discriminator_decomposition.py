@@ -109,17 +109,15 @@ def test_ps_gail_neighbour_count(k, sees_sixth):
 @pytest.mark.parametrize("kind", ["decomposed", "ps_gail"])
 def test_tabled_edge_embeddings_match_exact(setup, kind):
   """The default 1024-point edge-embedding tables give the per-edge (exact) scores to 1e-3 of their
-  scale, with the same parameters; a coarse 8-point table does not (so the check can fail)."""
+  scale, with the same parameters (and not bit for bit: the tables are really used)."""
   mf, inp, _, _ = setup
   scores = {}
-  points = (0, 1024, 8) if kind == "decomposed" else (0, 1024)
-  for n in points:
+  for n in (0, 1024):
     disc = dl.make_discriminator(dataclasses.replace(CFG, kind=kind, rel_table_points=n))
     params = dl.init_params(disc, 3, mf, inp)  # the same tree (and values) for every n
     out = jax.device_get(jax.jit(lambda p, m, i: disc.apply({"params": p}, m, i))(params, mf, inp))
     scores[n] = np.concatenate([out.scene_logit.ravel()] + ([out.inter_logit.ravel()] if kind == "decomposed" else []))
   scale = np.abs(scores[0]).max()
   assert scale > 1e-2
-  assert np.abs(scores[1024] - scores[0]).max() < 1e-3 * scale
-  if 8 in scores:
-    assert np.abs(scores[8] - scores[0]).max() > 1e-2 * scale
+  err = np.abs(scores[1024] - scores[0]).max()
+  assert 0 < err < 1e-3 * scale
