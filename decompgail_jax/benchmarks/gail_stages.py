@@ -26,14 +26,24 @@ print("RESULT " + json.dumps(bench(sys.argv[1], int(sys.argv[2]))), flush=True)
 """
 
 
+def dummy_batch(config, mesh):
+  """`config.gail.global_batch` dummy scenes at `config.data`'s sizes, as the loop's sharded `Batch`."""
+  import numpy as np
+  from decompgail_jax.data.loader import Batch, stack_scenes
+  from decompgail_jax.data.scene import dummy_scene
+  from decompgail_jax.train import mesh as mesh_lib
+  d = config.data
+  rng = np.random.default_rng(0)
+  scenes = [dummy_scene(rng, d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points, d.max_signal_lanes)
+            for _ in range(int(config.gail.global_batch))]
+  return mesh_lib.shard_batch(Batch(scene=stack_scenes(scenes), mask=np.ones(len(scenes), bool)), mesh)
+
+
 def bench(method: str, points: int) -> dict:
   """{"<stage>_compile_s", "<stage>_s"} of the full demo's fine-tune of `method` (in this process)."""
   import jax
   import jax.numpy as jnp
-  import numpy as np
   from decompgail_jax.configlib import load_config
-  from decompgail_jax.data.loader import Batch, stack_scenes
-  from decompgail_jax.data.scene import dummy_scene
   from decompgail_jax.demo import pipeline as pl
   from decompgail_jax.train import gail, mesh as mesh_lib
   config = pl.gail_config(load_config("configs/demo.py"), method, 0)
@@ -46,11 +56,7 @@ def bench(method: str, points: int) -> dict:
     t0 = time.perf_counter()
     compiled[name] = low.compile()
     out[f"{name}_compile_s"] = time.perf_counter() - t0
-  d = config.data
-  rng = np.random.default_rng(0)
-  scenes = [dummy_scene(rng, d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points, d.max_signal_lanes)
-            for _ in range(int(config.gail.global_batch))]
-  batch = mesh_lib.shard_batch(Batch(scene=stack_scenes(scenes), mask=np.ones(len(scenes), bool)), mesh)
+  batch = dummy_batch(config, mesh)
   for _ in range(2):  # warm-up, then the timed iteration (fresh zero state: the stages donate theirs)
     st = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype, device=s.sharding), abstract)
     t0 = time.perf_counter()

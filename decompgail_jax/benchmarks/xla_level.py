@@ -48,10 +48,8 @@ def collect_bench() -> dict:
   """Compile and best-of-2 run seconds of the quick demo's DecompGAIL collect stage (in this process)."""
   import jax
   import jax.numpy as jnp
-  import numpy as np
+  from decompgail_jax.benchmarks.gail_stages import dummy_batch
   from decompgail_jax.configlib import load_config
-  from decompgail_jax.data.loader import Batch, stack_scenes
-  from decompgail_jax.data.scene import dummy_scene
   from decompgail_jax.demo import pipeline as pl
   from decompgail_jax.train import gail, mesh as mesh_lib
   config = pl.gail_config(load_config("configs/demo.py:quick"), "configs/decompgail.py", 0)
@@ -61,11 +59,7 @@ def collect_bench() -> dict:
   t0 = time.perf_counter()
   compiled = lowered.compile()
   compile_s = time.perf_counter() - t0
-  d = config.data
-  rng = np.random.default_rng(0)
-  scenes = [dummy_scene(rng, d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points, d.max_signal_lanes)
-            for _ in range(int(config.gail.global_batch))]
-  batch = mesh_lib.shard_batch(Batch(scene=stack_scenes(scenes), mask=np.ones(len(scenes), bool)), mesh)
+  batch = dummy_batch(config, mesh)
   params = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype, device=s.sharding), abstract.policy_params)
   args = (params, batch, table, jax.random.key(0), jnp.zeros(abstract.step.shape, abstract.step.dtype))
   jax.block_until_ready(compiled(*args))  # warm-up
