@@ -46,9 +46,9 @@ def get_config(arg=None):
   # part of 2 CPU cores idle; 2 batches of 2 at once took 0.67 of the time of batches of 4 one after
   # another (bin/benchmark rollout_threads, README). 1: one after another.
   c.rollout_threads = 2
-  # XLA optimisation level 0 for the demo's own rollouts (evaluation and figures): faster compiles.
+  # XLA optimisation level 0 for the demo's own evaluation rollouts: faster compiles.
   c.fast_compile = False
-  # Threads compiling the evaluation rollouts, the fine-tunes' stages and the figures' program in the
+  # Threads compiling the evaluation rollouts and the fine-tunes' stages (the figures reuse those) in the
   # background while the study runs; 0: off, -1: 1 when JAX runs on an accelerator (whose host cores
   # idle while it trains), else 0. On 2 CPU cores the study's own programs keep both cores busy and
   # the background slowed BC as much as it saved later (README).
@@ -68,12 +68,16 @@ def get_config(arg=None):
   # Optimised XLA for the iteration: level 0 (gail.fast_compile) compiles its three stages somewhat
   # faster but makes every iteration slower, a net loss on 2 CPU cores after a few iterations.
   c.gail_overrides = []
+  # The discriminator's neighbour count applied at run time (disc.runtime_k): PS-GAIL (5) and PS-GAIL
+  # (all) then share one compiled discriminator stage (one compile fewer; PS-GAIL (5) computes the
+  # all-agents set, masked to its 5 nearest).
+  c.disc_runtime_k = True
   c.gail_iterations = 2 if quick else 20 if long else 16
   # 0: no meta-metric during fine-tuning (Figure 3's right panel empty; --quick: its 2 iterations would
   # give one point, for another rollout and metrics compile)
   c.gail_eval_every = 0 if quick else 5 if long else 4
   c.gail_eval_scenes = 2 if quick else 4
-  c.figure_scenes = 1 if quick else 2
+  c.figure_scenes = 1 if quick else 2  # at most gail_batch: scored by the fine-tune's own stages, one batch
   if arg == "smoke":
     c.workdir = "runs/demo_smoke"
     c.splits = ml_collections.ConfigDict({

@@ -94,18 +94,20 @@ def _table(text: str) -> dict[str, list[str]]:
   return rows
 
 
-AHEAD = {"jit(rollout_program)": 1, "jit(collect_stage)": 1, "jit(policy_stage)": 1, "jit(disc_stage)": 3,
-         "jit(score)": 1}
+AHEAD = {"jit(rollout_program)": 1, "jit(collect_stage)": 1, "jit(policy_stage)": 1, "jit(disc_stage)": 2}
 
 
 def test_programs_compiled_ahead_compile_once_in_the_background(demo):
-  # configs/demo.py: compile_ahead. The evaluations' rollouts, the fine-tunes' stages (collect and
-  # policy shared by the three methods, a discriminator each) and the figures' program compile in
-  # the background thread only: their first calls in the study find them compiled.
+  # configs/demo.py: compile_ahead. The evaluations' rollouts and the fine-tunes' stages (collect and
+  # policy shared by the three methods, one discriminator stage for DecompGAIL and one for both
+  # PS-GAIL variants, disc_runtime_k) compile in the background thread only:
+  # their first calls in the study find them compiled, and the figures' scores (`gail.score_batch`,
+  # DecompGAIL's collect and discriminator stages) compile nothing more.
   seen = re.findall(r"compiled: (\S+) in (\S+)$", demo["first"], re.M)  # after any progress bar
   for name, count in AHEAD.items():
     threads = [t for n, t in seen if n == name]
     assert len(threads) == count and all(t.startswith("compile-ahead") for t in threads), (name, threads)
+  assert "discriminator scores of 1 DecompGAIL rollouts" in demo["first"]
 
 
 def test_report_has_every_section(demo):

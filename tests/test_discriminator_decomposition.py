@@ -121,3 +121,28 @@ def test_tabled_edge_embeddings_match_exact(setup, kind):
   assert scale > 1e-2
   err = np.abs(scores[1024] - scores[0]).max()
   assert 0 < err < 1e-3 * scale
+
+
+@pytest.mark.parametrize("kind", ["ps_gail", "decomposed"])
+def test_runtime_neighbour_cap_equals_static_k(kind):
+  """`disc.runtime_k`: the all-agents set capped at run time (one program for every cap) scores as
+  k_neighbours=5 does, to float rounding (the masked slots add zeros in another order); the
+  no-cap value is the all-agents set bit for bit."""
+  cfg = dataclasses.replace(CFG, kind=kind, num_blocks=1, a2a_radius=60.0)
+  static, full = (dl.make_discriminator(dataclasses.replace(cfg, k_neighbours=k)) for k in (5, 0))
+  mf, inp = _line_scene()
+  params = dl.init_params(full, 1, mf, inp)  # the tree does not depend on k
+  five = jax.device_get(jax.jit(lambda i: static.apply({"params": params}, mf, i))(inp))
+  capped = jax.jit(lambda i, cap: full.apply({"params": params}, mf, i, cap))
+  a, nocap = (jax.device_get(capped(inp, jnp.int32(c))) for c in (5, np.iinfo(np.int32).max))
+  every = jax.device_get(jax.jit(lambda i: full.apply({"params": params}, mf, i))(inp))
+  np.testing.assert_allclose(a.scene_logit, five.scene_logit, rtol=1e-5, atol=1e-6)
+  np.testing.assert_array_equal(a.pairs.mask[..., :5], five.pairs.mask)
+  np.testing.assert_array_equal(a.pairs.idx[..., :5], five.pairs.idx)
+  assert not a.pairs.mask[..., 5:].any() and every.pairs.mask[..., 5:].any()
+  if kind == "decomposed":
+    m = five.pairs.mask
+    np.testing.assert_allclose(a.inter_logit[..., :5][m], five.inter_logit[m], rtol=1e-5, atol=1e-6)
+  np.testing.assert_array_equal(nocap.scene_logit, every.scene_logit)
+  if kind == "ps_gail":  # the 6th neighbour moves PS-GAIL's scores: the cap really cut it
+    assert np.abs(a.scene_logit - every.scene_logit).max() > 1e-5

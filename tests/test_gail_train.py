@@ -119,6 +119,33 @@ def test_bin_train_gail_writes_the_documented_keys(world, tmp_path, stage_compil
   world["gail_workdir"] = str(wd)
 
 
+@pytest.mark.slow
+def test_score_batch_gives_the_scores_an_iteration_trained_on(world, stage_compiles):
+  # gail.score_batch (the demo's figures) runs a run's own collect and discriminator stages: from
+  # checkpoint 1, with the run's key, step 1 and the second training batch, its scores and rewards
+  # are the ones iteration 2 logged, and a process that trained the run compiles nothing for it.
+  if "gail_workdir" not in world:
+    pytest.skip("needs test_bin_train_gail_writes_the_documented_keys first")
+  wd = world["gail_workdir"]
+  run = gail.load_run(wd, step=1, mesh=mesh_lib.make_mesh())
+  g = run.config.gail
+  S = int(g.global_batch)
+  batch = next(iter(SceneLoader(g.train_cache, S, seed=int(g.seed), train=True, device_put=False, start_batch=1)))
+  ro, scored = jax.device_get(gail.score_batch(run, batch, run.state.key, step=1))
+  assert stage_compiles == []
+  rows = metrics_log.read_jsonl(os.path.join(wd, "metrics.jsonl"))
+  row = next(r for r in rows if r["step"] == 2 and "disc/loss" in r)
+  pol = scored["policy"]
+  valid = np.asarray(pol.valid)
+  assert valid.shape == np.asarray(scored["reward"]).shape and valid.any()
+  score = 1.0 / (1.0 + np.exp(-np.asarray(pol.scene_logit, np.float64)))
+  np.testing.assert_allclose(score[valid].mean(), row["disc/policy_scene_mean"], rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(scored["reward"])[valid].mean(), row["reward/agent_mean"], rtol=1e-5)
+  assert np.all(np.asarray(scored["reward"])[~valid] == 0.0)
+  R, A = valid.shape[1], valid.shape[2]
+  assert np.asarray(ro.x).shape == (S, R, A, 80)
+
+
 def _leaves(state):
   return [np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
           for x in jax.tree.leaves(jax.device_get(state))]
@@ -195,3 +222,9 @@ def test_stage_specs_share_what_methods_share():
   assert cc == c and dc == d and pc != p
   cs, ds, ps = gail.stage_specs(specs["social"])
   assert cs == c and ps == p and ds != d
+  # disc.runtime_k: PS-GAIL's neighbour counts share one discriminator stage (k passed at run time).
+  ps = lambda k, ov: gail.GailSpec.from_config(load_config(os.path.join(ROOT, f"configs/ps_gail.py:x,{k}"), ov))
+  assert gail.stage_specs(ps("k5", []))[1] != gail.stage_specs(ps("all", []))[1]
+  shared = {k: ps(k, ["disc.runtime_k=True"]) for k in ("k5", "all")}
+  assert gail.stage_specs(shared["k5"])[1] == gail.stage_specs(shared["all"])[1]
+  assert [gail.neighbour_limit(shared[k]) for k in ("k5", "all")] == [5, np.iinfo(np.int32).max]

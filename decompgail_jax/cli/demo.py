@@ -137,10 +137,9 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
   figures["stability"] = timed("figures", stability_figure, logs, os.path.join(fig_dir, "stability.png"))
   if "DecompGAIL" in last_dirs:
     k = int(cfg.figure_scenes)
-    timed("figures", wait, "score rollouts")
     npz = timed("figures", pl.ensure_score_rollouts, last_dirs["DecompGAIL"], scenes[:k], ids[:k], int(cfg.seed),
                 os.path.join(fig_dir, "decompgail_scores.npz"),
-                {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)}, bool(cfg.fast_compile))
+                {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)})
     figures.update(timed("figures", pl.render_score_figures, npz, paths["val"], fig_dir))
   timings["total"] = time.time() - t_all
   settings = {"argv": ["bin/demo"] + list(argv), "seeds": seeds, "validation scenes": len(ids),

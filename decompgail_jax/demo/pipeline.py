@@ -187,7 +187,7 @@ def policy_rollouts(model, params, table, scenes, num_rollouts: int, seed: int, 
 def compile_ahead(cfg: ml_collections.ConfigDict, bc_cfg: ml_collections.ConfigDict, seed: int, workers: int = 1):
   """A `compile_ahead.Background` of `workers` threads compiling, in the order the study
   needs them, the programs that do not need BC first: the policy rollouts of the evaluations, each
-  fine-tune's three stages (shared stages compile once), the figures' score rollouts. It pays where
+  fine-tune's three stages (shared stages compile once; the figures reuse DecompGAIL's). It pays where
   cores would idle while the study runs one program at a time, not on 2 cores (configs/demo.py)."""
   from decompgail_jax.compile_ahead import Background
   from decompgail_jax.train import gail
@@ -196,10 +196,6 @@ def compile_ahead(cfg: ml_collections.ConfigDict, bc_cfg: ml_collections.ConfigD
                                                                   bool(cfg.fast_compile)))
   for name, spec in cfg.methods.items():
     bg.submit(f"fine-tune {name}", lambda spec=spec: gail.precompile(gail_config(cfg, spec, seed), workers=1))
-  if "DecompGAIL" in cfg.methods:
-    bg.submit("score rollouts", lambda: precompile_score_rollouts(
-        gail_config(cfg, cfg.methods["DecompGAIL"], seed), min(int(cfg.figure_scenes), int(cfg.eval_scenes)),
-        bool(cfg.fast_compile)))
   return bg
 
 
@@ -236,7 +232,8 @@ def gail_config(cfg: ml_collections.ConfigDict, spec: str, seed: int):
       f"gail.global_batch={int(cfg.gail_batch)}",
       f"gail.eval_batch={min(int(cfg.rollout_batch), int(cfg.gail_eval_scenes))}",
       f"gail.eval_threads={int(cfg.rollout_threads)}",
-      f"gail.eval_num_scenes={int(cfg.gail_eval_scenes)}", f"gail.seed={int(seed)}"] + list(cfg.gail_overrides))
+      f"gail.eval_num_scenes={int(cfg.gail_eval_scenes)}", f"gail.seed={int(seed)}",
+      f"disc.runtime_k={bool(cfg.disc_runtime_k)}"] + list(cfg.gail_overrides))
 
 
 def train_gail(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, bc_workdir: str):
@@ -256,65 +253,33 @@ def run_slug(name: str) -> str:
 
 
 # -- figures ------------------------------------------------------------------------------------------
-@functools.lru_cache(maxsize=4)
-def _score_fn(spec, fast_compile: bool):
-  """jit(one rollout per scene -> (rollout, the discriminator's policy scores, rewards)) for a GailSpec."""
-  import jax
-  from decompgail_jax.models import discriminator as disc_lib
-  from decompgail_jax.models.policy import SmartPolicy
-  from decompgail_jax.rl import gail_batch
-  from decompgail_jax.sim.rollout import rollout, scene_keys
-  model, disc = SmartPolicy(spec.model), disc_lib.make_discriminator(spec.disc)
-  rcfg = spec.rollout.__class__(**{**spec.rollout.__dict__, "num_rollouts": 1})
-
-  def score(pp, dp, sc, key, table):
-    ro = rollout(pp, model, sc, scene_keys(key, sc.scenario_index), rcfg, table)
-    data = jax.vmap(lambda s, r: gail_batch.prepare_scene(pp, model, table, s, r))(sc, ro)
-    _, pol = gail_batch.disc_scores(disc, dp, data)
-    r, _ = gail_batch.rewards(pol, data.policy, spec.loss)
-    return ro, pol, r
-
-  return jax.jit(score, compiler_options=rollout_compiler_options(fast_compile))
-
-
-def precompile_score_rollouts(gail_config, num_scenes: int, fast_compile: bool = False) -> float:
-  """Compiles `score_rollouts`' program for a fine-tune of `gail_config` before it has run."""
-  import jax
-  from decompgail_jax.data.scene import abstract_scene
-  from decompgail_jax.tokens import agent as agent_tok
-  from decompgail_jax.train import gail, mesh as mesh_lib
-  from decompgail_jax.train.smart_task import load_vocabulary
-  t0 = time.perf_counter()
-  spec = gail.GailSpec.from_config(gail_config)
-  vocab = load_vocabulary(gail_config.tokens)
-  table = agent_tok.vocab_table(vocab)
-  # As `gail.load_run` restores a run: on a 1-device mesh.
-  mesh = mesh_lib.make_mesh(jax.local_devices()[:1])
-  _, abstract = gail.initial_state(gail_config, spec, None, table, vocab.content_hash, mesh)
-  sb = abstract_scene(gail_config.data, num_scenes)
-  _score_fn(spec, bool(fast_compile)).trace(abstract.policy_params, abstract.disc_params, sb,
-                                            jax.eval_shape(lambda: jax.random.key(0)), table).lower().compile()
-  return time.perf_counter() - t0
-
-
-def score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str, fast_compile: bool = False) -> str:
+def score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str) -> str:
   """One DecompGAIL rollout per scene with the decomposed discriminator's scores, as a rollout .npz.
 
   Extra per-agent arrays [S, 1, A, 16]: reward (r_t^i), scene_realism (S_t^i) and inter_with_sdc
   (I_t^{sdc,i}: the SDC's interaction realism with agent i; NaN where i is not its neighbour).
+  Computed by the fine-tune's own compiled stages (`gail.score_batch`): no program of its own.
   """
   import jax
   import jax.numpy as jnp
-  from decompgail_jax.data.loader import stack_scenes
+  from decompgail_jax.data.loader import Batch, empty_scene_like, stack_scenes
   from decompgail_jax.sim import output as sim_out
-  from decompgail_jax.train import gail
+  from decompgail_jax.train import gail, mesh as mesh_lib
 
-  run = gail.load_run(gail_workdir)
-  sb = stack_scenes(list(scenes))
-  jfn = _score_fn(run.spec, bool(fast_compile))
-  ro, pol, r = jax.device_get(jfn(run.policy_params, run.disc_params, sb, jax.random.key(seed), run.table))
+  run = gail.load_run(gail_workdir, mesh=mesh_lib.make_mesh())  # the mesh it trained on (train_gail)
+  S, k = int(run.config.gail.global_batch), len(scenes)
+  if not 0 < k <= S:
+    raise UserError(f"figure_scenes={k}: must be between 1 and the fine-tune's gail.global_batch={S}")
+  scenes = list(scenes)
+  batch = Batch(scene=stack_scenes(scenes + [empty_scene_like(scenes[0])] * (S - k)), mask=np.arange(S) < k)
+  ro, scored = jax.device_get(gail.score_batch(run, batch, jax.random.key(seed)))
+  first = lambda a: np.asarray(a)[:k, :1]  # the real scenes, their first rollout
+  ro = jax.tree.map(lambda a: np.asarray(a)[:k], ro)
+  ro = ro.replace(x=ro.x[:, :1], y=ro.y[:, :1], z=ro.z[:, :1], heading_10hz=ro.heading_10hz[:, :1])
+  pol = jax.tree.map(first, scored["policy"])
+  sb = stack_scenes(scenes)
   d = sim_out.rollout_arrays(ro, sb, ids)
-  d["reward"] = np.asarray(r, np.float32)
+  d["reward"] = first(scored["reward"]).astype(np.float32)
   d["scene_realism"] = np.asarray(jax.nn.sigmoid(pol.scene_logit), np.float32)
   S, R, A, D = d["reward"].shape
   inter = np.full((S, R, A, D), np.nan, np.float32)
@@ -324,8 +289,8 @@ def score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str, fast_co
     for s in range(S):
       sdc = int(np.argmax(np.asarray(sb.agent_role)[s, :, 0]))
       for t in range(D):
-        for k in np.flatnonzero(mask[s, 0, sdc, t]):
-          inter[s, 0, idx[s, 0, sdc, t, k], t] = I[s, 0, sdc, t, k]
+        for j in np.flatnonzero(mask[s, 0, sdc, t]):
+          inter[s, 0, idx[s, 0, sdc, t, j], t] = I[s, 0, sdc, t, j]
   d["inter_with_sdc"] = inter
   tmp = f"{path}.tmp-{os.getpid()}"
   with open(tmp, "wb") as f:
@@ -334,8 +299,7 @@ def score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str, fast_co
   return path
 
 
-def ensure_score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str, source,
-                          fast_compile: bool = False) -> str:
+def ensure_score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str, source) -> str:
   """`score_rollouts`, reused when `path` exists and its sidecar `path`.json names the same scenes and run."""
   key = {"scenario_ids": list(ids), "seed": int(seed), "workdir": os.path.abspath(gail_workdir), "source": source}
   side = path + ".json"
@@ -345,7 +309,7 @@ def ensure_score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str, 
         log(f"{os.path.basename(path)}: reused")
         return path
   t0 = time.time()
-  score_rollouts(gail_workdir, scenes, ids, seed, path, fast_compile)
+  score_rollouts(gail_workdir, scenes, ids, seed, path)
   _write_json(side, key)
   log(f"{os.path.basename(path)}: discriminator scores of {len(ids)} DecompGAIL rollouts ({time.time() - t0:.0f} s)")
   return path

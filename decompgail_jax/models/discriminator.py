@@ -52,6 +52,10 @@ class DiscConfig:
   time_window: temporal attention reach (tokens); pl2a_radius / k_map_agent: map->agent edges.
   a2a_radius / k_neighbours: the neighbour set (interaction pairs, or PS-GAIL's agent-agent
   edges): the k nearest valid agents within the radius; k_neighbours <= 0 means all of them.
+  runtime_k: the fine-tune's compiled stage builds the all-agents set and caps it at k_neighbours
+  at run time (`pair_graph`'s limit), so fine-tunes that differ only in k_neighbours share one
+  compiled discriminator stage (the demo's PS-GAIL variants) for the all-agents set's compute.
+  The module itself ignores it (a caller passes the limit).
   rel_table_points / temporal_max_dist: as the policy's ModelConfig: the relative-pose (edge)
   embeddings read from 1024-point tables by cubic Hermite interpolation, 0 evaluates them per
   edge. They are most of the discriminator update's flops; same parameters either way.
@@ -71,6 +75,7 @@ class DiscConfig:
   k_map_agent: int = 64
   a2a_radius: float = 60.0
   k_neighbours: int = 0
+  runtime_k: bool = False
   num_agent_types: int = 3
   rel_table_points: int = 1024
   temporal_max_dist: float = 150.0
@@ -118,10 +123,12 @@ class DiscOutput:
   embedding: jnp.ndarray
 
 
-def pair_graph(pos, heading, valid, k: int, radius: float) -> PairGraph:
+def pair_graph(pos, heading, valid, k: int, radius: float, limit=None) -> PairGraph:
   """The k nearest other valid agents within `radius` at every step (k <= 0: all of them).
 
   pos f32 [A, T, 2], heading f32 [A, T], valid bool [A, T]. Ties go to the lower index.
+  limit: None, or an i32 scalar (may be traced): only the `limit` nearest of the k slots are
+  unmasked, so one compiled program serves every neighbour count up to k (slots nearest first).
   """
   A, T = valid.shape
   k = A if k <= 0 else k
@@ -131,6 +138,8 @@ def pair_graph(pos, heading, valid, k: int, radius: float) -> PairGraph:
     return nearest(p, p, allowed, k, radius)
 
   idx, mask = jax.vmap(one, in_axes=(1, 1), out_axes=1)(pos, valid)
+  if limit is not None:
+    mask = mask & (jnp.arange(idx.shape[-1]) < limit)
   steps = jnp.arange(T)[None, :, None]
   rel = rel_pose(pos[idx, steps], heading[idx, steps], pos[:, :, None], heading[:, :, None])
   return PairGraph(idx=idx, mask=mask, rel=rel)
@@ -215,8 +224,9 @@ class DecomposedDiscriminator(nn.Module):
     """Node inputs [A, T, H]."""
     return self.node(inp)
 
-  def score(self, map_feats: MapFeatures, inp: AgentInputs, x) -> DiscOutput:
-    """Scores given node inputs x [A, T, H] (from `embed`, or perturbed for gradient penalties)."""
+  def score(self, map_feats: MapFeatures, inp: AgentInputs, x, limit=None) -> DiscOutput:
+    """Scores given node inputs x [A, T, H] (from `embed`, or perturbed for gradient penalties);
+    limit: a runtime cap on the neighbour count (`pair_graph`)."""
     c = self.cfg
     A, T = inp.valid.shape
     H = c.hidden_dim
@@ -233,15 +243,15 @@ class DecomposedDiscriminator(nn.Module):
     for layer in self.m_attn:
       x = layer(x, m_src, r_m, m_mask, True)
     scene = self.scene_head(x)[..., 0]
-    pairs = pair_graph(pos, head, valid, c.k_neighbours, c.a2a_radius)
+    pairs = pair_graph(pos, head, valid, c.k_neighbours, c.a2a_radius, limit)
     steps = jnp.arange(T)[None, :, None]
     temp_j = temp[pairs.idx, steps]  # [A, T, K, H]
     temp_i = jnp.broadcast_to(temp[:, :, None], temp_j.shape)
     inter = self.inter_head(jnp.concatenate([temp_i, self.r_pair_emb(pairs.rel), temp_j], -1))[..., 0]
     return DiscOutput(scene_logit=scene, inter_logit=inter, pairs=pairs, embedding=emb)
 
-  def __call__(self, map_feats: MapFeatures, inp: AgentInputs) -> DiscOutput:
-    return self.score(map_feats, inp, self.embed(inp))
+  def __call__(self, map_feats: MapFeatures, inp: AgentInputs, limit=None) -> DiscOutput:
+    return self.score(map_feats, inp, self.embed(inp), limit)
 
 
 class PSGailDiscriminator(nn.Module):
@@ -263,7 +273,7 @@ class PSGailDiscriminator(nn.Module):
   def embed(self, inp: AgentInputs):
     return self.node(inp)
 
-  def score(self, map_feats: MapFeatures, inp: AgentInputs, x) -> DiscOutput:
+  def score(self, map_feats: MapFeatures, inp: AgentInputs, x, limit=None) -> DiscOutput:
     c = self.cfg
     A, T = inp.valid.shape
     H = c.hidden_dim
@@ -274,7 +284,7 @@ class PSGailDiscriminator(nn.Module):
     m_idx, m_rel, m_mask = _map_edges(map_feats, pos, head, valid, c.k_map_agent, c.pl2a_radius)
     r_m = standardize(self.r_m_emb(m_rel))
     m_src = gather_standardized(map_feats.feat, m_idx)
-    pairs = pair_graph(pos, head, valid, c.k_neighbours, c.a2a_radius)
+    pairs = pair_graph(pos, head, valid, c.k_neighbours, c.a2a_radius, limit)
     a_nbr = pairs.idx * T + jnp.arange(T)[None, :, None]
     r_a = standardize(self.r_a_emb(pairs.rel))
     for l in range(c.num_blocks):
@@ -283,8 +293,8 @@ class PSGailDiscriminator(nn.Module):
       x = self.a_attn[l](x, gather_standardized(x.reshape(A * T, H), a_nbr), r_a, pairs.mask, True)
     return DiscOutput(scene_logit=self.head(x)[..., 0], inter_logit=None, pairs=pairs, embedding=emb)
 
-  def __call__(self, map_feats: MapFeatures, inp: AgentInputs) -> DiscOutput:
-    return self.score(map_feats, inp, self.embed(inp))
+  def __call__(self, map_feats: MapFeatures, inp: AgentInputs, limit=None) -> DiscOutput:
+    return self.score(map_feats, inp, self.embed(inp), limit)
 
 
 def make_discriminator(cfg: DiscConfig) -> nn.Module:

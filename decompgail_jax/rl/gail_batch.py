@@ -100,11 +100,11 @@ def prepare_scene(policy_params, model: SmartPolicy, table: agent_tok.VocabTable
 # ------------------------------------------------------------------------------------------------
 # Discriminator.
 
-def _apply(disc, params, mf: MapFeatures, inp: AgentInputs, x=None) -> DiscOutput:
+def _apply(disc, params, mf: MapFeatures, inp: AgentInputs, x=None, limit=None) -> DiscOutput:
   v = {"params": params}
   if x is None:
-    return disc.apply(v, mf, inp)
-  return disc.apply(v, mf, inp, x, method="score")
+    return disc.apply(v, mf, inp, limit)
+  return disc.apply(v, mf, inp, x, limit, method="score")
 
 
 def _stack(expert, policy):
@@ -112,8 +112,10 @@ def _stack(expert, policy):
   return jax.tree.map(lambda e, p: jnp.concatenate([e[:, None], p], 1), expert, policy)
 
 
-def disc_outputs(disc, params, data: SceneData, x_expert=None, x_policy=None) -> tuple[DiscOutput, DiscOutput]:
-  """Full-sequence outputs: expert [S, A, T, ...], policy [S, R, A, T, ...] (optional node inputs x).
+def disc_outputs(disc, params, data: SceneData, x_expert=None, x_policy=None, limit=None
+                 ) -> tuple[DiscOutput, DiscOutput]:
+  """Full-sequence outputs: expert [S, A, T, ...], policy [S, R, A, T, ...] (optional node inputs x;
+  limit: the runtime neighbour cap of `discriminator.pair_graph`).
 
   Both go through ONE vmapped call (the expert sequence stacked in front of the rollouts), so the
   discriminator is traced, differentiated and compiled once."""
@@ -122,8 +124,8 @@ def disc_outputs(disc, params, data: SceneData, x_expert=None, x_policy=None) ->
 
   def scene(mf, seqs, xs):
     if xs is None:
-      return jax.vmap(lambda i: _apply(disc, params, mf, i))(seqs)
-    return jax.vmap(lambda i, xx: _apply(disc, params, mf, i, xx))(seqs, xs)
+      return jax.vmap(lambda i: _apply(disc, params, mf, i, None, limit))(seqs)
+    return jax.vmap(lambda i, xx: _apply(disc, params, mf, i, xx, limit))(seqs, xs)
 
   out = jax.vmap(scene)(data.map_feats, inp, x)
   return jax.tree.map(lambda a: a[:, 0], out), jax.tree.map(lambda a: a[:, 1:], out)
@@ -138,9 +140,9 @@ def scored(out: DiscOutput, valid) -> Scores:
                 valid=valid)
 
 
-def disc_scores(disc, params, data: SceneData) -> tuple[Scores, Scores]:
+def disc_scores(disc, params, data: SceneData, limit=None) -> tuple[Scores, Scores]:
   """Scores of the expert [S, A, D] and policy [S, R, A, D] sequences."""
-  e, p = disc_outputs(disc, params, data)
+  e, p = disc_outputs(disc, params, data, limit=limit)
   return scored(e, data.valid_expert), scored(p, data.valid_policy)
 
 
@@ -175,7 +177,7 @@ def step_logit(out: DiscOutput, valid, cfg: GailLossConfig):
 
 
 def gradient_penalty(disc, params, data: SceneData, e_out: DiscOutput, p_out: DiscOutput, cfg: GailLossConfig,
-                     key) -> jnp.ndarray:
+                     key, limit=None) -> jnp.ndarray:
   """cfg.gradient_penalty w.r.t. the node inputs (stop_gradient), one row per agent step.
 
   R1 differentiates at the expert sequences, R2 at the policy sequences, WGAN-GP at
@@ -191,13 +193,13 @@ def gradient_penalty(disc, params, data: SceneData, e_out: DiscOutput, p_out: Di
   if kind == "r1":
     def d_fn(rows):
       x = rows.reshape(xe.shape)
-      out = jax.vmap(lambda mf, inp, xx: _apply(disc, params, mf, inp, xx))(data.map_feats, data.expert, x)
+      out = jax.vmap(lambda mf, inp, xx: _apply(disc, params, mf, inp, xx, limit))(data.map_feats, data.expert, x)
       return step_logit(out, data.valid_expert, cfg).reshape(-1)
     x_real, x_fake = xe.reshape(-1, H), xe.reshape(-1, H)
   else:
     def d_fn(rows):
       x = rows.reshape(xp.shape)
-      out = jax.vmap(lambda mf, inp, xx: jax.vmap(lambda i, x1: _apply(disc, params, mf, i, x1))(inp, xx))(
+      out = jax.vmap(lambda mf, inp, xx: jax.vmap(lambda i, x1: _apply(disc, params, mf, i, x1, limit))(inp, xx))(
           data.map_feats, data.policy, x)
       return step_logit(out, data.valid_policy, cfg).reshape(-1)
     x_real = jnp.broadcast_to(xe[:, None], xp.shape).reshape(-1, H)
@@ -205,16 +207,17 @@ def gradient_penalty(disc, params, data: SceneData, e_out: DiscOutput, p_out: Di
   return penalties.gradient_penalty(kind, d_fn, x_real, x_fake, key)
 
 
-def disc_loss(params, disc, data: SceneData, cfg: GailLossConfig, key) -> tuple[jnp.ndarray, dict]:
+def disc_loss(params, disc, data: SceneData, cfg: GailLossConfig, key, limit=None) -> tuple[jnp.ndarray, dict]:
   """BCE (expert 1, policy 0; interaction terms weighted by w_ij) + gp_weight x gradient penalty.
 
+  limit: the discriminator's runtime neighbour cap (`discriminator.pair_graph`), or None.
   Returns (loss, aux) with aux["expert"], aux["policy"]: the Scores (before this update)."""
-  e_out, p_out = disc_outputs(disc, params, data)
+  e_out, p_out = disc_outputs(disc, params, data, limit=limit)
   e, p = scored(e_out, data.valid_expert), scored(p_out, data.valid_policy)
   es, ei, we = _terms(e, cfg)
   ps, pi, wp = _terms(p, cfg)
   bce, parts = rw.discriminator_bce(es, ps, ei, pi, we, wp, e.valid, p.valid)
-  gp = gradient_penalty(disc, params, data, e_out, p_out, cfg, key)
+  gp = gradient_penalty(disc, params, data, e_out, p_out, cfg, key, limit)
   loss = bce + cfg.gp_weight * gp
   aux = {"expert": jax.lax.stop_gradient(e), "policy": jax.lax.stop_gradient(p), "bce": bce, "gp": gp}
   aux.update(parts)

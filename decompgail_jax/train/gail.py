@@ -148,21 +148,33 @@ def iteration_keys(state_key, step):
 
 def collect(policy_params, batch, table: agent_tok.VocabTable, key, *, spec: GailSpec) -> gb.SceneData:
   """Stage 1: rollouts of the current policy on the batch and the GAIL inputs of each scene."""
+  return collect_with_rollouts(policy_params, batch, table, key, spec=spec)[0]
+
+
+def collect_with_rollouts(policy_params, batch, table: agent_tok.VocabTable, key, *, spec: GailSpec
+                          ) -> tuple[gb.SceneData, rollout_lib.RolloutOutput]:
+  """`collect`, and the rollouts themselves (their 10 Hz poses: what `score_batch` returns)."""
   model = SmartPolicy(spec.model)
   scenes = batch.scene
   ro = rollout_lib.rollout(policy_params, model, scenes, rollout_lib.scene_keys(key, scenes.scenario_index),
                            spec.rollout, table)
-  return jax.vmap(lambda s, r, ok: gb.prepare_scene(policy_params, model, table, s, r, ok,
+  data = jax.vmap(lambda s, r, ok: gb.prepare_scene(policy_params, model, table, s, r, ok,
                                                     spec.heading_threshold))(scenes, ro, batch.mask)
+  return data, ro
 
 
-def disc_update(disc_params, disc_opt_state, data: gb.SceneData, key, *, spec: GailSpec):
+def disc_update(disc_params, disc_opt_state, data: gb.SceneData, key, *, spec: GailSpec, limit=None):
   """Stages 2-3: one discriminator update; rewards from the scores before it, GAE.
 
-  Returns (disc_params, disc_opt_state, advantages, returns [S, R, A, D], metrics)."""
+  limit: None, or the discriminator's neighbour cap as an i32 scalar (`disc.runtime_k`).
+
+  Returns (disc_params, disc_opt_state, advantages, returns [S, R, A, D], metrics, scored):
+  scored = {"reward": the agent reward r [S, R, A, D], "policy": the rollouts' `gb.Scores`}, both
+  from the discriminator before its update (what the figures colour agents by)."""
   disc = disc_lib.make_discriminator(spec.disc)
   lc = spec.loss
-  (d_loss, d_aux), d_grads = jax.value_and_grad(gb.disc_loss, has_aux=True)(disc_params, disc, data, lc, key)
+  (d_loss, d_aux), d_grads = jax.value_and_grad(gb.disc_loss, has_aux=True)(disc_params, disc, data, lc, key,
+                                                                            limit)
   d_updates, d_opt = disc_tx(spec).update(d_grads, disc_opt_state, disc_params)
   disc_params = optax.apply_updates(disc_params, d_updates)
 
@@ -183,7 +195,7 @@ def disc_update(disc_params, disc_opt_state, data: gb.SceneData, key, *, spec: G
   for k in ("scene_loss", "inter_loss"):
     if k in d_aux:
       metrics[f"disc/{k}"] = d_aux[k]
-  return disc_params, d_opt, adv, ret, metrics
+  return disc_params, d_opt, adv, ret, metrics, {"reward": r_agent, "policy": d_aux["policy"]}
 
 
 def policy_update(policy_params, policy_opt_state, data: gb.SceneData, adv, ret, *, spec: GailSpec):
@@ -208,7 +220,8 @@ def gail_iteration(state: GailState, batch, table: agent_tok.VocabTable, *, spec
   stages in order, as one pure function (`make_iteration_fn` jits the stages separately)."""
   k_roll, k_gp = iteration_keys(state.key, state.step)
   data = collect(state.policy_params, batch, table, k_roll, spec=spec)
-  disc_params, d_opt, adv, ret, metrics = disc_update(state.disc_params, state.disc_opt_state, data, k_gp, spec=spec)
+  disc_params, d_opt, adv, ret, metrics, _ = disc_update(state.disc_params, state.disc_opt_state, data, k_gp,
+                                                         spec=spec)
   policy_params, p_opt, p_metrics = policy_update(state.policy_params, state.policy_opt_state, data, adv, ret,
                                                   spec=spec)
   new_state = state.replace(step=state.step + 1, policy_params=policy_params, policy_opt_state=p_opt,
@@ -223,9 +236,16 @@ _DISC_ONLY = ("scene_realism", "interaction_realism", "interaction_weighting", "
               "gamma", "gae_lambda", "normalize_advantages")
 
 
+def neighbour_limit(spec: GailSpec) -> int:
+  """The runtime neighbour cap the discriminator stage gets: k_neighbours (<= 0: no cap)."""
+  k = int(spec.disc.k_neighbours)
+  return k if k > 0 else int(np.iinfo(np.int32).max)
+
+
 def stage_specs(spec: GailSpec) -> tuple[GailSpec, GailSpec, GailSpec]:
   """(collect, disc_update, policy_update) specs: `spec` with the fields a stage never reads reset
-  to one canonical value."""
+  to one canonical value; with `disc.runtime_k` the discriminator's k_neighbours too (the stage
+  gets it at run time, `neighbour_limit`)."""
   canon_disc = disc_lib.DiscConfig()
   canon_loss = GailLossConfig()
   canon_opt = optim.OptimConfig()
@@ -233,8 +253,9 @@ def stage_specs(spec: GailSpec) -> tuple[GailSpec, GailSpec, GailSpec]:
   loss_policy = dataclasses.replace(spec.loss, **{f: getattr(canon_loss, f) for f in _DISC_ONLY})
   loss_disc = dataclasses.replace(canon_loss, **{f: getattr(spec.loss, f) for f in _DISC_ONLY})
   c = dataclasses.replace(spec, disc=canon_disc, loss=canon_loss, policy_optim=canon_opt, disc_optim=canon_opt)
-  d = dataclasses.replace(spec, model=ModelConfig(), rollout=RolloutConfig(), loss=loss_disc, policy_optim=canon_opt,
-                          heading_threshold=canon_heading)
+  disc = dataclasses.replace(spec.disc, k_neighbours=0) if spec.disc.runtime_k else spec.disc
+  d = dataclasses.replace(spec, model=ModelConfig(), rollout=RolloutConfig(), disc=disc, loss=loss_disc,
+                          policy_optim=canon_opt, heading_threshold=canon_heading)
   p = dataclasses.replace(spec, disc=canon_disc, loss=loss_policy, disc_optim=canon_opt,
                           heading_threshold=canon_heading)
   return c, d, p
@@ -245,21 +266,27 @@ def _stage_fn(stage: str, spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile:
   rep, data = mesh_lib.replicated(mesh), mesh_lib.batch_sharded(mesh)
   opts = compiler_options(fast_compile)  # the disc and policy stages train: XLA's default level
   if stage == "collect":
-    def collect_stage(params, batch, table, key, step):
-      return collect(params, batch, table, iteration_keys(key, step)[0], spec=spec)
+    def collect_stage(params, batch, table, key, step):  # the loop drops the rollouts, `score_batch` keeps them
+      return collect_with_rollouts(params, batch, table, iteration_keys(key, step)[0], spec=spec)
     # mostly the rollout: XLA CPU level 2 compiles it faster at the same speed (xla_options)
     return jax.jit(collect_stage, in_shardings=(rep, data, rep, rep, rep), out_shardings=data,
                    compiler_options=rollout_compiler_options(fast_compile))
   if stage == "disc":
-    def disc_stage(params, opt_state, d, key, step):
-      return disc_update(params, opt_state, d, iteration_keys(key, step)[1], spec=spec)
-    return jax.jit(disc_stage, in_shardings=(rep, rep, data, rep, rep), out_shardings=(rep, rep, data, data, rep),
+    def disc_stage(params, opt_state, d, key, step, limit):
+      return disc_update(params, opt_state, d, iteration_keys(key, step)[1], spec=spec,
+                         limit=limit if spec.disc.runtime_k else None)
+    return jax.jit(disc_stage, in_shardings=(rep, rep, data, rep, rep, rep),
+                   out_shardings=(rep, rep, data, data, rep, data),
                    donate_argnums=(0, 1), compiler_options=opts)
   def policy_stage(params, opt_state, d, adv, ret, step):
     p, o, m = policy_update(params, opt_state, d, adv, ret, spec=spec)
     return p, o, step + 1, m
   return jax.jit(policy_stage, in_shardings=(rep, rep, data, data, data, rep), out_shardings=(rep, rep, rep, rep),
                  donate_argnums=(0, 1), compiler_options=opts)
+
+
+def _limit(spec: GailSpec, mesh: jax.sharding.Mesh):
+  return jax.device_put(jnp.int32(neighbour_limit(spec)), mesh_lib.replicated(mesh))
 
 
 def make_iteration_fn(spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile: bool = False):
@@ -275,11 +302,12 @@ def make_iteration_fn(spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile: boo
   f_collect = _stage_fn("collect", sc, mesh, fast_compile)
   f_disc = _stage_fn("disc", sd, mesh, fast_compile)
   f_policy = _stage_fn("policy", sp, mesh, fast_compile)
+  limit = _limit(spec, mesh)
 
   def run(state: GailState, batch, table):
-    data = f_collect(state.policy_params, batch, table, state.key, state.step)
-    disc_params, d_opt, adv, ret, metrics = f_disc(state.disc_params, state.disc_opt_state, data, state.key,
-                                                   state.step)
+    data, _ = f_collect(state.policy_params, batch, table, state.key, state.step)
+    disc_params, d_opt, adv, ret, metrics, _ = f_disc(state.disc_params, state.disc_opt_state, data, state.key,
+                                                      state.step, limit)
     policy_params, p_opt, step, p_metrics = f_policy(state.policy_params, state.policy_opt_state, data, adv, ret,
                                                      state.step)
     new = state.replace(step=step, policy_params=policy_params, policy_opt_state=p_opt, disc_params=disc_params,
@@ -300,8 +328,9 @@ def lower_stages(spec: GailSpec, mesh: jax.sharding.Mesh, state, batch, table, f
   f_d = _stage_fn("disc", sd, mesh, fast_compile)
   f_p = _stage_fn("policy", sp, mesh, fast_compile)
   t_c = f_c.trace(state.policy_params, batch, table, state.key, state.step)
-  data = t_c.out_info
-  t_d = f_d.trace(state.disc_params, state.disc_opt_state, data, state.key, state.step)
+  data = t_c.out_info[0]
+  limit = jax.ShapeDtypeStruct((), jnp.int32, sharding=mesh_lib.replicated(mesh))
+  t_d = f_d.trace(state.disc_params, state.disc_opt_state, data, state.key, state.step, limit)
   adv, ret = t_d.out_info[2], t_d.out_info[3]
   t_p = f_p.trace(state.policy_params, state.policy_opt_state, data, adv, ret, state.step)
   return {"collect": t_c.lower(), "disc": t_d.lower(), "policy": t_p.lower()}
@@ -555,10 +584,13 @@ class GailRun:
   policy_params: Any
   disc_params: Any
   step: int
+  state: GailState | None = None
+  mesh: jax.sharding.Mesh | None = None
 
 
-def load_run(workdir: str, step: int | None = None) -> GailRun:
-  """Restores a bin/train_gail workdir's checkpoint (default: the latest) on the first local device."""
+def load_run(workdir: str, step: int | None = None, mesh: jax.sharding.Mesh | None = None) -> GailRun:
+  """Restores a bin/train_gail workdir's checkpoint (default: the latest), replicated on `mesh`
+  (default: the first local device; pass the training mesh to reuse its compiled stages)."""
   from decompgail_jax.train.smart_task import load_vocabulary
 
   ckpt = checkpointing.Checkpointer(workdir, keep_best=0, read_only=True)
@@ -570,10 +602,34 @@ def load_run(workdir: str, step: int | None = None) -> GailRun:
     spec = GailSpec.from_config(config)
     vocab = load_vocabulary(config.tokens)
     table = agent_tok.vocab_table(vocab)
-    mesh = mesh_lib.make_mesh(jax.local_devices()[:1])
+    mesh = mesh_lib.make_mesh(jax.local_devices()[:1]) if mesh is None else mesh
     _, abstract = initial_state(config, spec, None, table, vocab.content_hash, mesh)
     state = ckpt.restore(step, abstract, vocab_hash=vocab.content_hash)
   finally:
     ckpt.close()
   return GailRun(config=config, spec=spec, model=SmartPolicy(spec.model), disc=disc_lib.make_discriminator(spec.disc),
-                 table=table, policy_params=state.policy_params, disc_params=state.disc_params, step=step)
+                 table=jax.device_put(table, mesh_lib.replicated(mesh)), policy_params=state.policy_params,
+                 disc_params=state.disc_params, step=step, state=state, mesh=mesh)
+
+
+def score_batch(run: GailRun, batch, key, step: int = 0) -> tuple[rollout_lib.RolloutOutput, dict]:
+  """Rollouts of a restored run's policy on `batch` (a host loader `Batch` of `gail.global_batch`
+  scenes; padding scenes masked) with their per-agent rewards and discriminator scores, by the
+  run's own collect and discriminator stages: the programs of its training iteration, so a
+  process that trained it on the same mesh compiles nothing new. The discriminator update the
+  stage also computes is discarded.
+
+  key, step: as the iteration's (`iteration_keys(key, step)`): with the run's state key, its step
+  and that step's training batch, the scores are the ones iteration step + 1 trained on.
+  Returns (RolloutOutput [S, R, ...], {"reward": f32 [S, R, A, D], "policy": `gb.Scores`})."""
+  sc, sd, _ = stage_specs(run.spec)
+  fast = bool(run.config.gail.get("fast_compile", False))
+  f_c = _stage_fn("collect", sc, run.mesh, fast)
+  f_d = _stage_fn("disc", sd, run.mesh, fast)
+  rep = mesh_lib.replicated(run.mesh)
+  key, step = jax.device_put((key, jnp.asarray(step, jnp.int32)), rep)
+  batch = mesh_lib.shard_batch(batch, run.mesh)
+  data, ro = f_c(run.policy_params, batch, run.table, key, step)
+  # The stage donates the discriminator's params and optimizer state: give it copies.
+  params, opt = jax.tree.map(jnp.copy, (run.disc_params, run.state.disc_opt_state))
+  return ro, f_d(params, opt, data, key, step, _limit(run.spec, run.mesh))[-1]

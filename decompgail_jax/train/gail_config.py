@@ -41,7 +41,7 @@ def disc_section(hidden: int, heads: int, head_dim: int, kind: str) -> ml_collec
   return ml_collections.ConfigDict(dict(
       kind=kind, hidden_dim=hidden, num_heads=heads, head_dim=head_dim, num_freq_bands=64, mlp_embed_width=128,
       mlp_width=128, num_temporal_layers=2, num_map_layers=2, num_blocks=2, time_window=6, pl2a_radius=30.0,
-      k_map_agent=64, a2a_radius=60.0, k_neighbours=0, num_agent_types=3,
+      k_map_agent=64, a2a_radius=60.0, k_neighbours=0, runtime_k=False, num_agent_types=3,
       rel_table_points=1024, temporal_max_dist=150.0))
 
 
