@@ -56,6 +56,32 @@ def test_graph_attention_masking_and_dropout():
   assert not np.allclose(np.asarray(d1), np.asarray(out))
 
 
+def test_bc_dropout_key_is_rbg_deterministic_and_drops():
+  """BC's dropout masks come from an "rbg" key (smart_task.dropout_key: XLA's bit generator, not an
+  inlined Threefry): the same key gives the same masks, another key others, at the layer's rate."""
+  from decompgail_jax.train.smart_task import dropout_key
+  k = dropout_key(jax.random.key(3))
+  assert str(jax.random.key_impl(k)) == "rbg"
+  k3 = jax.random.key(3)
+  assert dropout_key(k3, "threefry") is k3  # train.dropout_prng=threefry: the step's own key
+  from decompgail_jax.errors import UserError
+  with pytest.raises(UserError, match="train.dropout_prng='philox'"):
+    dropout_key(jax.random.key(3), "philox")
+  keep = np.asarray(jax.jit(lambda kk: jax.random.bernoulli(kk, 0.9, (200_000,)))(k))
+  assert abs(keep.mean() - 0.9) < 0.005
+  layer = GraphAttention(16, 2, 4, dropout=0.5)
+  rng = np.random.default_rng(0)
+  x = jnp.asarray(rng.normal(size=(3, 16)), jnp.float32)
+  nbr = jnp.array([[1, 2], [0, 2], [0, 1]])
+  r = jnp.asarray(rng.normal(size=(3, 2, 16)), jnp.float32)
+  mask = jnp.ones((3, 2), bool)
+  p = layer.init(jax.random.key(0), x, gather_standardized(x, nbr), standardize(r), mask)
+  run = lambda key: np.asarray(_attend(layer, p, x, x, nbr, r, mask, deterministic=False, rngs={"dropout": key}))
+  a, b, c = run(k), run(dropout_key(jax.random.key(3))), run(dropout_key(jax.random.key(4)))
+  np.testing.assert_array_equal(a, b)
+  assert not np.allclose(a, c) and not np.allclose(a, np.asarray(_attend(layer, p, x, x, nbr, r, mask)))
+
+
 def _reference_attention(p, x, src, nbr, r, mask, bipartite, nh, d):
   """The layer written the direct way in numpy (float64): per-edge keys and values, then softmax."""
   P = {k: {n: np.asarray(v, np.float64) for n, v in sub.items()} for k, sub in p["params"].items()}

@@ -2,6 +2,7 @@
 
   bin/benchmark train_step [--presets nano,tiny] [--agents 32,64,128] [--map-tokens 2048]
                            [--batch 1] [--steps 5] [--vocab-size 2048] [--rel-table-points 1024,0]
+                           [--dropout-prng rbg,threefry]
 
 Builds dummy scenes (straight-line agents, random map pieces) of the given sizes, compiles the
 jitted, donated BC step over all local devices, and times `--steps` steps after one warm-up.
@@ -42,7 +43,7 @@ def _peak_bytes() -> tuple[int, str]:
 
 
 def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, vocab_size: int,
-          rel_table_points: int | None = None) -> dict:
+          rel_table_points: int | None = None, dropout_prng: str | None = None) -> dict:
   mesh = mesh_lib.make_mesh(jax.local_devices())
   cfg = ml_collections.ConfigDict()
   # The committed 2048-token vocabulary; other sizes are built from the config's synthetic snippets.
@@ -54,6 +55,8 @@ def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, voc
     cfg.model.rel_table_points = rel_table_points
   cfg.train = bc.default_train_config()
   cfg.train.global_batch = batch * mesh.size
+  if dropout_prng is not None:
+    cfg.train.dropout_prng = dropout_prng
   cfg.data = ml_collections.ConfigDict(dict(max_agents=agents, max_map_tokens=map_tokens, max_edge_points=16,
                                             max_lane_points=16, max_signal_lanes=2, num_steps=91))
   rng = np.random.default_rng(0)
@@ -98,17 +101,23 @@ def main(argv=None) -> int:
   p.add_argument("--rel-table-points", default="",
                  help="comma list of ModelConfig.rel_table_points to compare (0 = exact edge embeddings); "
                       "default: the preset's")
+  p.add_argument("--dropout-prng", default="",
+                 help="comma list of train.dropout_prng to compare (rbg, threefry); default: the config's (rbg)")
   args = p.parse_args(argv)
   tables = [int(x) for x in args.rel_table_points.split(",")] if args.rel_table_points else [None]
+  prngs = args.dropout_prng.split(",") if args.dropout_prng else [None]
+  if bad := [x for x in prngs if x is not None and x not in smart_task.DROPOUT_PRNGS]:
+    p.error(f"--dropout-prng: unknown {bad} (choose from {', '.join(smart_task.DROPOUT_PRNGS)})")
   from decompgail_jax.benchmarks.roofline import gemm_peak_gflops
   print(f"gemm_peak_gflops={gemm_peak_gflops():.0f} (a jitted 2048x2048 f32 matmul: this machine's scale)", flush=True)
   print(f"# {mesh_lib.describe()}; map tokens {args.map_tokens}; vocab {args.vocab_size}")
   rows = []
-  for preset, a, tp in itertools.product(args.presets.split(","), (int(x) for x in args.agents.split(",")), tables):
-    r = bench(preset, a, args.map_tokens, args.batch, args.steps, args.vocab_size, tp)
-    if tp == tables[0]:  # the first setting is the one compared with CAT-K
+  for preset, a, tp, dp in itertools.product(args.presets.split(","), (int(x) for x in args.agents.split(",")), tables,
+                                             prngs):
+    r = bench(preset, a, args.map_tokens, args.batch, args.steps, args.vocab_size, tp, dp)
+    if tp == tables[0] and dp == prngs[0]:  # the first setting is the one compared with CAT-K
       rows.append(r)
-    tag = "" if tp is None else f" rel_table_points={tp}"
+    tag = ("" if tp is None else f" rel_table_points={tp}") + ("" if dp is None else f" dropout_prng={dp}")
     print(f"{r['preset']:5s} params={r['params']} agents={a:4d}{tag} scenes={r['scenes']} step={r['step_s']:.3f}s "
           f"scenes/s={r['scenes_per_s']:.2f} tokens/s={r['tokens_per_s']:.0f} compile={r['compile_s']:.1f}s "
           f"peak={r['peak_gb']:.2f}GiB({r['peak_kind']}) loss={r['loss']:.3f} gflop={r['gflop']:.0f} "

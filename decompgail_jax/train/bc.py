@@ -64,6 +64,7 @@ def default_train_config() -> ml_collections.ConfigDict:
       progress=True,
       tensorboard=True,
       fast_compile=False,       # XLA backend optimisation level 0: about half the CPU compile time, slower steps
+      dropout_prng="rbg",       # dropout masks' PRNG: rbg (XLA's bit generator) or threefry (smart_task.dropout_key)
   ))
 
 

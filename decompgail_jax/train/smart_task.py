@@ -47,6 +47,25 @@ def train_mask(scene: scene_lib.Scene, key: jax.Array, max_agents: int) -> tuple
   return valid, cand & (rank < max_agents)
 
 
+DROPOUT_PRNGS = ("rbg", "threefry")
+
+
+def dropout_key(key: jax.Array, impl: str = "rbg") -> jax.Array:
+  """The dropout key of a training step from its (Threefry) key.
+
+  impl "rbg" (`train.dropout_prng`, the default): a key of JAX's "rbg" implementation drawn from
+  `key`, whose random bits are one XLA RngBitGenerator op per mask instead of an inlined Threefry
+  hash: `bin/benchmark train_step --presets tiny --agents 50 --steps 3 --dropout-prng threefry,rbg`
+  compiled the step in 33.0 s vs 42.9 s, at the same step time (4.35 vs 4.27 s). Deterministic given `key` and identical across shardings; a scene's masks may depend on
+  the batch it is in (rbg's vmap over keys is not per key), which dropout does not mind.
+  "threefry": `key` itself."""
+  if impl == "threefry":
+    return key
+  if impl != "rbg":
+    raise UserError(f"config: train.dropout_prng={impl!r} is not one of {DROPOUT_PRNGS}")
+  return jax.random.wrap_key_data(jax.random.bits(key, (4,), jnp.uint32), impl="rbg")
+
+
 def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
   """The SMART BC task over `config.train.train_cache` / `config.train.eval_cache` (cache folders)."""
   from decompgail_jax.models.policy import SmartPolicy, agent_inputs
@@ -64,6 +83,8 @@ def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
   heading_threshold = float(config.tokens.heading_threshold)
   tcfg = config.train
   max_train_agents = int(tcfg.get("train_max_agents", 32))
+  dropout_prng = str(tcfg.get("dropout_prng", "rbg"))
+  dropout_key(jax.random.key(0), dropout_prng)  # a bad value fails here, not inside the first step
 
   def scene_inputs(scene):
     tokens = agent_tok.tokenize_scene(scene, table, heading_threshold)
@@ -82,7 +103,7 @@ def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
       scene = scene.replace(agent_valid=valid)
     tokens, mt, inp = scene_inputs(scene)
     out = model.apply({"params": params}, mt, inp, deterministic=not train,
-                      rngs={"dropout": drop_key} if train else {})
+                      rngs={"dropout": dropout_key(drop_key, dropout_prng)} if train else {})
     target, mask = agent_tok.recovery_targets(table, tokens.agent_type, tokens.pos, tokens.heading, tokens.valid,
                                               tokens.gt_pos_raw, tokens.gt_head_raw, tokens.gt_valid_raw)
     mask = mask & scene.agent_mask[:, None] & scene_ok
