@@ -31,6 +31,13 @@ def get_config(arg=None):
       "val": {"num_scenarios": 32, "shards": 1},
       "test": {"num_scenarios": 16, "shards": 1},
   })
+  if quick:  # a first look needs 40 training and 2 validation scenes: smaller splits of their own
+    c.data_root, c.cache_root = "data/synthetic_quick", "data/cache_quick"
+    c.splits = ml_collections.ConfigDict({
+        "train": {"num_scenarios": 64, "shards": 2},
+        "val": {"num_scenarios": 8, "shards": 1},
+        "test": {"num_scenarios": 4, "shards": 1},
+    })
   c.workers = 2
   # Lighter scenes than WOMD's 128 tracks so that every stage fits 2 CPU cores: the 32 tracks nearest
   # the SDC are kept (bin/make_synthetic --max-tracks 32), and map pieces capped nearest the SDC.
@@ -55,7 +62,7 @@ def get_config(arg=None):
   c.compile_ahead = -1
   # BC pretraining of the nano preset; bc_eval: a validation loss at the last update.
   c.bc_steps = 10 if quick else 150 if long else 120
-  c.bc_batch = 4
+  c.bc_batch = 2 if quick else 4
   c.bc_eval = not quick  # the report does not read it; --quick saves its compile
   c.bc_overrides = []  # more overrides of configs/bc_nano.py (its train section)
   # Fine-tunes: method name -> config file spec (relative to the repository root).
