@@ -1,7 +1,7 @@
 """The demo study run by bin/demo (sizes for 2 CPU cores).
 
   bin/demo                 # full study (24.3 min on 2 CPU cores with a cold XLA cache, README)
-  bin/demo --quick         # a first look (about 9 min on 2 cores with a cold XLA cache; the 5-min goal is not met)
+  bin/demo --quick         # a first look (about 4 min on 2 cores with a cold XLA cache; slower when the machine is)
   bin/demo --config configs/demo.py:long   # the earlier, longer defaults: 150 BC updates, 20 iterations
   bin/demo --seeds 3       # fine-tunes repeated with 3 seeds, mean and std in the report
   bin/demo --config configs/demo.py:smoke workdir=/tmp/d data_root=/tmp/d/syn cache_root=/tmp/d/cache

@@ -21,7 +21,7 @@ from decompgail_jax.cli.common import make_parser, run
 
 def main(argv) -> int:
   p = make_parser("demo", __doc__.splitlines()[0])
-  p.add_argument("--quick", action="store_true", help="a first look at small sizes (about 9 minutes on 2 CPU cores with a cold XLA cache)")
+  p.add_argument("--quick", action="store_true", help="a first look at small sizes (about 4 minutes on 2 CPU cores with a cold XLA cache)")
   p.add_argument("--seeds", type=int, default=None, help="fine-tune seeds (mean and std in the report)")
   p.add_argument("--config", default="configs/demo.py", help="the demo config file")
   p.add_argument("overrides", nargs="*", help="config overrides key=value")
