@@ -1,6 +1,6 @@
 """The demo study run by bin/demo (sizes for 2 CPU cores).
 
-  bin/demo                 # full study (24.3 min on 2 CPU cores with a cold XLA cache, README)
+  bin/demo                 # full study (18-25 min on 2 CPU cores with a cold XLA cache, README)
   bin/demo --quick         # a first look (about 4 min on 2 cores with a cold XLA cache; slower when the machine is)
   bin/demo --config configs/demo.py:long   # the earlier, longer defaults: 150 BC updates, 20 iterations
   bin/demo --seeds 3       # fine-tunes repeated with 3 seeds, mean and std in the report
