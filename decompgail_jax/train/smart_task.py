@@ -59,11 +59,16 @@ def dropout_key(key: jax.Array, impl: str = "rbg") -> jax.Array:
   compiled the step in 33.0 s vs 42.9 s, at the same step time (4.35 vs 4.27 s). Deterministic given `key` and identical across shardings; a scene's masks may depend on
   the batch it is in (rbg's vmap over keys is not per key), which dropout does not mind.
   "threefry": `key` itself."""
-  if impl == "threefry":
+  if check_dropout_prng(impl) == "threefry":
     return key
-  if impl != "rbg":
-    raise UserError(f"config: train.dropout_prng={impl!r} is not one of {DROPOUT_PRNGS}")
   return jax.random.wrap_key_data(jax.random.bits(key, (4,), jnp.uint32), impl="rbg")
+
+
+def check_dropout_prng(impl: str) -> str:
+  """`impl`, or a one-line config error when it is not one of DROPOUT_PRNGS."""
+  if impl not in DROPOUT_PRNGS:
+    raise UserError(f"config: train.dropout_prng={impl!r} is not one of {DROPOUT_PRNGS}")
+  return impl
 
 
 def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
@@ -83,8 +88,7 @@ def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
   heading_threshold = float(config.tokens.heading_threshold)
   tcfg = config.train
   max_train_agents = int(tcfg.get("train_max_agents", 32))
-  dropout_prng = str(tcfg.get("dropout_prng", "rbg"))
-  dropout_key(jax.random.key(0), dropout_prng)  # a bad value fails here, not inside the first step
+  dropout_prng = check_dropout_prng(str(tcfg.get("dropout_prng", "rbg")))  # here, not inside the first step
 
   def scene_inputs(scene):
     tokens = agent_tok.tokenize_scene(scene, table, heading_threshold)
