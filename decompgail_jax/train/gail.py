@@ -285,6 +285,12 @@ def _stage_fn(stage: str, spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile:
                  donate_argnums=(0, 1), compiler_options=opts)
 
 
+def _stage_fns(spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile: bool):
+  """(collect, disc, policy): the jitted stages of `spec`'s iteration, each under its stage spec."""
+  return tuple(_stage_fn(name, s, mesh, fast_compile) for name, s in zip(("collect", "disc", "policy"),
+                                                                          stage_specs(spec)))
+
+
 def _limit(spec: GailSpec, mesh: jax.sharding.Mesh):
   return jax.device_put(jnp.int32(neighbour_limit(spec)), mesh_lib.replicated(mesh))
 
@@ -298,10 +304,7 @@ def make_iteration_fn(spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile: boo
   fast_compile), so runs in one process that share a stage's settings compile it once.
   fast_compile: XLA backend optimisation level 0 (CPU: about half the compile time, slower
   steps; for smoke runs and tests)."""
-  sc, sd, sp = stage_specs(spec)
-  f_collect = _stage_fn("collect", sc, mesh, fast_compile)
-  f_disc = _stage_fn("disc", sd, mesh, fast_compile)
-  f_policy = _stage_fn("policy", sp, mesh, fast_compile)
+  f_collect, f_disc, f_policy = _stage_fns(spec, mesh, fast_compile)
   limit = _limit(spec, mesh)
 
   def run(state: GailState, batch, table):
@@ -323,10 +326,7 @@ def lower_stages(spec: GailSpec, mesh: jax.sharding.Mesh, state, batch, table, f
 
   state / batch / table: concrete or abstract (`jax.ShapeDtypeStruct` trees with the shardings the
   loop's values will have); each stage's inputs are its predecessor's output shapes."""
-  sc, sd, sp = stage_specs(spec)
-  f_c = _stage_fn("collect", sc, mesh, fast_compile)
-  f_d = _stage_fn("disc", sd, mesh, fast_compile)
-  f_p = _stage_fn("policy", sp, mesh, fast_compile)
+  f_c, f_d, f_p = _stage_fns(spec, mesh, fast_compile)
   t_c = f_c.trace(state.policy_params, batch, table, state.key, state.step)
   data = t_c.out_info[0]
   limit = jax.ShapeDtypeStruct((), jnp.int32, sharding=mesh_lib.replicated(mesh))
@@ -622,10 +622,7 @@ def score_batch(run: GailRun, batch, key, step: int = 0) -> tuple[rollout_lib.Ro
   key, step: as the iteration's (`iteration_keys(key, step)`): with the run's state key, its step
   and that step's training batch, the scores are the ones iteration step + 1 trained on.
   Returns (RolloutOutput [S, R, ...], {"reward": f32 [S, R, A, D], "policy": `gb.Scores`})."""
-  sc, sd, _ = stage_specs(run.spec)
-  fast = bool(run.config.gail.get("fast_compile", False))
-  f_c = _stage_fn("collect", sc, run.mesh, fast)
-  f_d = _stage_fn("disc", sd, run.mesh, fast)
+  f_c, f_d, _ = _stage_fns(run.spec, run.mesh, bool(run.config.gail.get("fast_compile", False)))
   rep = mesh_lib.replicated(run.mesh)
   key, step = jax.device_put((key, jnp.asarray(step, jnp.int32)), rep)
   batch = mesh_lib.shard_batch(batch, run.mesh)
