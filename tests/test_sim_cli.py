@@ -73,3 +73,25 @@ def test_rollout_cli_one_line_errors(inputs, tmp_path):
               "--num-rollouts", "4", "--output", str(tmp_path / "o.tar.gz")])
   with pytest.raises(UserError, match="needs --random-init"):
     cli.main(["--config", str(d / "cfg.py"), "--scenarios", str(d / "val.tfrecord-*"), "--output", str(tmp_path / "o.npz")])
+
+
+def test_rollout_cli_threads_same_output(tmp_path):
+  """Batches in flight at once (--threads 2) give the rollouts of one at a time, in input order."""
+  import jax
+  recs = [generate_scenario(5, i, "val") for i in range(jax.device_count() + 1)]  # two batches
+  tfrecord.write_tfrecord(tmp_path / "val.tfrecord-00000-of-00001", recs)
+  (tmp_path / "cfg.py").write_text(CONFIG)
+  outs = {}
+  for threads in (1, 2):
+    outs[threads] = tmp_path / f"t{threads}.npz"
+    assert cli.main(["--config", str(tmp_path / "cfg.py"), "--random-init", "--scenarios",
+                     str(tmp_path / "val.tfrecord-*"), "--num-rollouts", "2", "--output", str(outs[threads]),
+                     "--no-progress", "--agent-buckets", "32,64", "--fast-compile", "--threads", str(threads),
+                     "--set", "model.num_agent_layers=1"]) == 0
+  a, b = load_rollouts_npz(str(outs[1])), load_rollouts_npz(str(outs[2]))
+  assert list(a["scenario_id"]) == list(b["scenario_id"]) == [parse_scenario(r).scenario_id for r in recs]
+  for k in ("x", "y", "z", "heading", "object_id"):
+    np.testing.assert_array_equal(a[k], b[k])
+  with pytest.raises(UserError, match="--threads"):
+    cli.main(["--config", str(tmp_path / "cfg.py"), "--random-init", "--scenarios", str(tmp_path / "val.tfrecord-*"),
+              "--output", str(tmp_path / "o.npz"), "--threads", "-1"])

@@ -1,14 +1,17 @@
 """bin/benchmark rollout: closed-loop rollout throughput of the jitted engine, after compilation.
 
   bin/benchmark rollout [--presets nano,tiny] [--agents 32,64,128] [--rollouts 32] [--scenes 1]
-      [--map-tokens 2048] [--repeats 2] [--vocab 2048] [--rel-table-points 1024,0]
+      [--map-tokens 2048] [--repeats 2] [--vocab 2048] [--rel-table-points 1024,0] [--threads 1,2] [--flops]
 
 For each preset and agent count: S synthetic scenes (`dummy_scene`: all agents real, M map tokens),
 a random-init policy and a 2048-token kinematic vocabulary; compiles `make_rollout_fn` once
 (compile time reported apart), then times `repeats` calls (the best is reported). Prints
 scenes/s, agent-steps/s (simulated agents x rollouts x 16 decisions per second), XLA's memory
-estimate of the compiled call (arguments + outputs + temporaries) and the process peak RSS. (No
-flop count: XLA's cost analysis counts the body of the 16-step scan once.)
+estimate of the compiled call (arguments + outputs + temporaries) and the process peak RSS.
+--threads T (T > 1): also T calls at once from T threads (as `bin/rollout --threads` runs batches),
+reported per scene (wall time / T). --flops: XLA's flop count of the whole call and the rate
+achieved; the cost analysis counts the 16-decision scan's body once, so a second program with one
+rollout is lowered (not run) and the per-rollout body, (F(R) - F(1)) / (R - 1), added 14 more times.
 Peer reference (issue 6): CAT-K's PyTorch SMART-tiny needs ~55 s for 32 rollouts of a 50-agent
 scene with 2121 map tokens on the same 2 cores; the last line is `speedup_vs_catk=<float>` for
 the tiny preset at the agent count closest to 50 (32 rollouts of one scene vs 55 s).
@@ -16,6 +19,7 @@ the tiny preset at the agent count closest to 50 (32 rollouts of one scene vs 55
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import itertools
 import resource
 import time
@@ -35,8 +39,9 @@ def _scenes(num_scenes: int, agents: int, map_tokens: int, seed: int = 0):
   return stack_scenes([dummy_scene(rng, agents, map_tokens) for _ in range(num_scenes)])
 
 
-def bench_one(preset: str, agents: int, rollouts: int, num_scenes: int, map_tokens: int, vocab: int,
-              repeats: int, rel_table_points: int | None = None) -> dict:
+def build(preset: str, agents: int, rollouts: int, num_scenes: int = 1, map_tokens: int = 2048, vocab: int = 2048,
+          rel_table_points: int | None = None):
+  """The jitted rollout program on dummy scenes, its arguments and (model, mesh): fn(*args) runs it."""
   from decompgail_jax.sim import fixtures
   from decompgail_jax.sim.config import RolloutConfig
   from decompgail_jax.sim.rollout import make_rollout_fn, scene_keys
@@ -50,6 +55,17 @@ def bench_one(preset: str, agents: int, rollouts: int, num_scenes: int, map_toke
   mesh = make_mesh() if num_scenes % jax.device_count() == 0 else None
   fn = make_rollout_fn(model, RolloutConfig(num_rollouts=rollouts), mesh)
   keys = scene_keys(jax.random.key(0), scenes.scenario_index)
+  args = (params, scenes, keys, table)
+  return fn, args, (model, mesh)
+
+
+def bench_one(preset: str, agents: int, rollouts: int, num_scenes: int, map_tokens: int, vocab: int,
+              repeats: int, rel_table_points: int | None = None, threads: tuple = (1,), flops: bool = False) -> dict:
+  from decompgail_jax.sim.config import RolloutConfig
+  from decompgail_jax.sim.rollout import NUM_DECISIONS, make_rollout_fn
+
+  fn, (params, scenes, keys, table), (model, mesh) = build(preset, agents, rollouts, num_scenes, map_tokens, vocab,
+                                                           rel_table_points)
   t0 = time.perf_counter()
   compiled = fn.lower(params, scenes, keys, table).compile()
   compile_s = time.perf_counter() - t0
@@ -57,15 +73,36 @@ def bench_one(preset: str, agents: int, rollouts: int, num_scenes: int, map_toke
   est = None
   if mem is not None:
     est = (mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes) / 2**20
-  best = float("inf")
-  for _ in range(repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(compiled(params, scenes, keys, table))
-    best = min(best, time.perf_counter() - t0)
+  def timed(calls: int) -> float:  # best wall time of `calls` concurrent calls, one per thread
+    best = float("inf")
+    for _ in range(repeats):
+      t0 = time.perf_counter()
+      if calls == 1:
+        jax.block_until_ready(compiled(params, scenes, keys, table))
+      else:
+        with concurrent.futures.ThreadPoolExecutor(calls) as pool:
+          list(pool.map(lambda _: jax.block_until_ready(compiled(params, scenes, keys, table)), range(calls)))
+      best = min(best, time.perf_counter() - t0)
+    return best
+
+  best = timed(1)
   steps = num_scenes * rollouts * agents * 16
+  threaded = {t: timed(t) / t for t in threads if t > 1}  # wall time per call
+  gflop = float("nan")
+  if flops and rollouts > 1:
+    one = make_rollout_fn(model, RolloutConfig(num_rollouts=1), mesh).lower(params, scenes, keys, table).compile()
+    f_r, f_1 = _flops(compiled), _flops(one)
+    gflop = (f_r + (NUM_DECISIONS - 2) * rollouts * (f_r - f_1) / (rollouts - 1)) / 1e9
   return dict(preset=preset, agents=agents, rollouts=rollouts, scenes=num_scenes, map_tokens=map_tokens,
               compile_s=compile_s, run_s=best, scenes_per_s=num_scenes / best, agent_steps_per_s=steps / best,
-              xla_mem_mib=est, peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+              xla_mem_mib=est, peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+              threaded_run_s=threaded, gflop=gflop)
+
+
+def _flops(compiled) -> float:
+  cost = compiled.cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  return float(cost.get("flops", float("nan"))) if cost else float("nan")
 
 
 def main(argv=None) -> int:
@@ -80,28 +117,40 @@ def main(argv=None) -> int:
   p.add_argument("--rel-table-points", default="",
                  help="comma list of ModelConfig.rel_table_points to compare (0 = exact edge embeddings); "
                       "default: the preset's")
+  p.add_argument("--threads", default="1", help="comma list: also time T calls at once from T threads (per scene)")
+  p.add_argument("--flops", action="store_true", help="XLA's flop count per call and the rate (one more compile)")
   a = p.parse_args(argv)
   tables = [int(x) for x in a.rel_table_points.split(",")] if a.rel_table_points else [None]
+  try:
+    threads = tuple(int(x) for x in a.threads.split(","))
+  except ValueError:
+    p.error(f"--threads: {a.threads!r} is not a comma list of integers")
+  if any(t < 1 for t in threads):
+    p.error(f"--threads: counts must be >= 1, got {a.threads!r}")
   from decompgail_jax.benchmarks.roofline import gemm_peak_gflops
   print(f"gemm_peak_gflops={gemm_peak_gflops():.0f} (a jitted 2048x2048 f32 matmul: this machine's scale)", flush=True)
   print(f"devices: {jax.device_count()} x {jax.devices()[0].platform}; rollouts={a.rollouts} scenes={a.scenes} "
         f"map_tokens={a.map_tokens} vocab={a.vocab}", flush=True)
   rows = []
   for preset, agents, tp in itertools.product(a.presets.split(","), (int(x) for x in a.agents.split(",")), tables):
-    r = bench_one(preset, agents, a.rollouts, a.scenes, a.map_tokens, a.vocab, a.repeats, tp)
+    r = bench_one(preset, agents, a.rollouts, a.scenes, a.map_tokens, a.vocab, a.repeats, tp, threads, a.flops)
     if tp == tables[0]:  # the first setting is the one compared with CAT-K
       rows.append(r)
     mem = "n/a" if r["xla_mem_mib"] is None else f"{r['xla_mem_mib']:.0f}"
     tag = "" if tp is None else f" rel_table_points={tp}"
     print(f"{preset:5s} agents={agents:4d}{tag} compile={r['compile_s']:7.1f}s run={r['run_s']:8.2f}s "
           f"scenes/s={r['scenes_per_s']:8.3f} agent-steps/s={r['agent_steps_per_s']:10.0f} "
-          f"xla_mem={mem}MiB peak_rss={r['peak_rss_mib']:.0f}MiB", flush=True)
+          f"xla_mem={mem}MiB peak_rss={r['peak_rss_mib']:.0f}MiB"
+          + (f" gflop={r['gflop']:.0f} ({r['gflop'] * r['scenes'] / r['run_s']:.1f} GFLOP/s)" if a.flops else "")
+          + "".join(f" threads={t}: {s:.2f}s per call" for t, s in r["threaded_run_s"].items()), flush=True)
   tiny = [r for r in rows if r["preset"] == "tiny"]
   if tiny and a.rollouts == 32:
     r = min(tiny, key=lambda r: (abs(r["agents"] - CATK_AGENTS), r["agents"]))
     per_scene = r["run_s"] / r["scenes"]
     print(f"tiny at {r['agents']} agents: {per_scene:.2f} s per scene (32 rollouts) vs CAT-K ~{CATK_TINY_32_ROLLOUTS_S:.0f} s "
           f"at {CATK_AGENTS} agents")
+    for t, s in r["threaded_run_s"].items():  # throughput, T scenes in flight: not the single-scene latency
+      print(f"threads={t}: {s / r['scenes']:.2f} s per scene, throughput_vs_catk={CATK_TINY_32_ROLLOUTS_S * r['scenes'] / s:.2f}")
     print(f"speedup_vs_catk={CATK_TINY_32_ROLLOUTS_S / per_scene:.2f}")
   else:
     print("speedup_vs_catk=nan (needs the tiny preset and --rollouts 32)")

@@ -42,8 +42,9 @@ def _peak_bytes() -> tuple[int, str]:
   return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024, "host-rss"
 
 
-def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, vocab_size: int,
-          rel_table_points: int | None = None, dropout_prng: str | None = None) -> dict:
+def build(preset: str, agents: int, map_tokens: int = 2048, batch: int = 1, vocab_size: int = 2048,
+          rel_table_points: int | None = None, dropout_prng: str | None = None):
+  """The jitted, donated BC step on dummy scenes and its (state, data): step(state, data) -> (state, metrics)."""
   mesh = mesh_lib.make_mesh(jax.local_devices())
   cfg = ml_collections.ConfigDict()
   # The committed 2048-token vocabulary; other sizes are built from the config's synthetic snippets.
@@ -70,9 +71,16 @@ def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, voc
   state = state_lib.create_train_state(task.init_params, tx, key, mesh, host_init=task.host_init)
   step = bc.make_steps(task, tx, cfg.train, mesh, abstract).train
   data = mesh_lib.shard_batch(host, mesh)
+  return step, state, data
+
+
+def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, vocab_size: int,
+          rel_table_points: int | None = None, dropout_prng: str | None = None) -> dict:
+  step, state, data = build(preset, agents, map_tokens, batch, vocab_size, rel_table_points, dropout_prng)
   t0 = time.perf_counter()
   step = step.lower(state, data).compile()
   compile_s = time.perf_counter() - t0
+  scenes = jax.tree.leaves(data)[0].shape[0]
   cost = step.cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   gflop = float(cost.get("flops", float("nan"))) / 1e9 if cost else float("nan")
@@ -85,8 +93,8 @@ def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, voc
   dt = (time.perf_counter() - t0) / steps
   peak, kind = _peak_bytes()
   n_params = sum(int(np.size(x)) for x in jax.tree.leaves(state.params))
-  return dict(preset=preset, params=n_params, agents=agents, map_tokens=map_tokens, scenes=len(scenes),
-              step_s=dt, scenes_per_s=len(scenes) / dt, tokens_per_s=len(scenes) * agents * 18 / dt,
+  return dict(preset=preset, params=n_params, agents=agents, map_tokens=map_tokens, scenes=scenes,
+              step_s=dt, scenes_per_s=scenes / dt, tokens_per_s=scenes * agents * 18 / dt,
               compile_s=compile_s, gflop=gflop, peak_gb=peak / 2**30, peak_kind=kind, loss=float(m["loss"]))
 
 

@@ -3,7 +3,7 @@
   bin/rollout (--checkpoint DIR [--step latest|best|N] | --config FILE[:ARG] --random-init [--set K=V ...])
       --scenarios GLOB [GLOB ...] --output FILE [--num-rollouts 32] [--batch-size B] [--seed S]
       [--top-k 48] [--temperature 1.0] [--distribution top_k|full] [--log-replay]
-      [--metadata configs/submission.py] [--meta K=V ...] [--agent-buckets 32,64,128]
+      [--metadata configs/submission.py] [--meta K=V ...] [--agent-buckets 32,64,128] [--threads T]
 
 Reads the TFRecords, preprocesses every scenario on the fly (`scene_from_scenario` with the
 config's `data` settings), rolls every sim agent (each track valid at the current step) out with
@@ -11,11 +11,16 @@ the policy (`decompgail_jax.sim.rollout`, one jitted call per batch, scenes shar
 devices), and writes OUTPUT: `.npz` (x, y, z, heading [S, R, A, 80], object_id [S, A],
 scenario_id [S]) or, for `.binproto` / `.tar.gz`, a WOSAC submission (needs 32 rollouts; metadata
 from --metadata, the parameter count from the params). Scene s uses the key fold_in(key(seed),
-s), s its position in the input order, so the output does not depend on --batch-size. Batches are
-cut to the smallest agent bucket that holds their agents (one compilation per bucket).
+s), s its position in the input order, so the output does not depend on --batch-size or --threads.
+Batches are cut to the smallest agent bucket that holds their agents (one compilation per bucket).
+--threads batches run at once (default 2 on CPU, where one XLA program leaves the cores part idle
+and two finish in ~0.7 of the time, `bin/benchmark rollout --threads 1,2`; 1 on accelerators);
+the next batch is read and preprocessed meanwhile.
 """
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import os
 import sys
 
@@ -43,6 +48,8 @@ def _parse(argv):
   p.add_argument("--num-rollouts", type=int, default=32)
   p.add_argument("--batch-size", type=int, default=0, help="scenes per jitted call (default: the device count)")
   p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--threads", type=int, default=0,
+                 help="batches in flight at once (default: 2 on CPU, 1 on accelerators; the output is the same)")
   p.add_argument("--top-k", type=int, default=None, help="default: the config's rollout.top_k, else 48")
   p.add_argument("--temperature", type=float, default=None)
   p.add_argument("--distribution", choices=("top_k", "full"), default=None)
@@ -177,6 +184,8 @@ def main(argv) -> int:
     raise UserError(f"--num-rollouts: a WOSAC submission needs exactly 32 rollouts, got {args.num_rollouts}")
   if args.batch_size < 0:
     raise UserError(f"--batch-size: must be >= 1, got {args.batch_size}")
+  if args.threads < 0:
+    raise UserError(f"--threads: must be >= 1, got {args.threads}")
 
   import jax
 
@@ -201,39 +210,61 @@ def main(argv) -> int:
   base_key = jax.random.key(args.seed)
   params = jax.device_put(params, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
 
+  threads = args.threads or (2 if jax.default_backend() == "cpu" else 1)
   total = sum(count_records(f) for f in files)
   bar = tqdm(total=total, desc="rollout", unit="scenario", disable=args.no_progress, file=sys.stderr)
   parts, sim_ids, pending = [], {}, []
+  inflight = collections.deque()  # futures of submitted batches, oldest first: parts stay in input order
 
-  def flush():
-    if not pending:
-      return
-    scenes = [s for s, _ in pending]
-    ids = [i for _, i in pending]
+  compiled_buckets = set()
+
+  def run_batch(chunk, bucket):
+    scenes = [s for s, _ in chunk]
+    ids = [i for _, i in chunk]
     n_real = len(scenes)
     scenes += [empty_scene_like(scenes[0])] * (batch - n_real)
-    stacked = stack_scenes(scenes)
-    need = int(stacked.agent_mask.sum(1).max())
-    stacked = _cut_agents(stacked, next(b for b in buckets if b >= need))
+    stacked = _cut_agents(stack_scenes(scenes), bucket)
     keys = scene_keys(base_key, stacked.scenario_index)
     out = run_fn(params, stacked, keys, table)
     keep = np.arange(batch) < n_real
-    parts.append(rollout_arrays(jax.device_get(out), stacked, ids + [""] * (batch - n_real), keep))
-    bar.update(n_real)
-    pending.clear()
+    return rollout_arrays(jax.device_get(out), stacked, ids + [""] * (batch - n_real), keep), n_real
+
+  def collect(limit):
+    while len(inflight) > limit:
+      part, n_real = inflight.popleft().result()
+      parts.append(part)
+      bar.update(n_real)
+
+  def flush(pool):
+    if pending:
+      need = max(int(np.sum(s.agent_mask)) for s, _ in pending)
+      bucket = next(b for b in buckets if b >= need)
+      collect(threads - 1)  # at most `threads` batches in flight, the next one read meanwhile
+      inflight.append(pool.submit(run_batch, list(pending), bucket))
+      pending.clear()
+      if bucket not in compiled_buckets:  # a bucket's first batch compiles alone, not once per thread
+        collect(0)
+        compiled_buckets.add(bucket)
 
   index = 0
-  for path in files:
-    for rec, sc in read_scenarios(path):
-      if sc.scenario_id in sim_ids:
-        raise UserError(f"{path} record {rec}: scenario {sc.scenario_id} appears twice in the scenario files")
-      scene = scene_from_scenario(sc, config.data, index)
-      sim_ids[sc.scenario_id] = submission.sim_agent_ids_of(sc)
-      pending.append((scene, sc.scenario_id))
-      index += 1
-      if len(pending) == batch:
-        flush()
-  flush()
+  with concurrent.futures.ThreadPoolExecutor(threads, thread_name_prefix="rollout") as pool:
+    try:
+      for path in files:
+        for rec, sc in read_scenarios(path):
+          if sc.scenario_id in sim_ids:
+            raise UserError(f"{path} record {rec}: scenario {sc.scenario_id} appears twice in the scenario files")
+          scene = scene_from_scenario(sc, config.data, index)
+          sim_ids[sc.scenario_id] = submission.sim_agent_ids_of(sc)
+          pending.append((scene, sc.scenario_id))
+          index += 1
+          if len(pending) == batch:
+            flush(pool)
+      flush(pool)
+      collect(0)
+    except BaseException:
+      for f in inflight:
+        f.cancel()
+      raise
   bar.close()
   if not parts:
     raise UserError(f"{args.scenarios[0]}: no scenarios found")
