@@ -88,15 +88,17 @@ def bench_one(preset: str, agents: int, rollouts: int, num_scenes: int, map_toke
   best = timed(1)
   steps = num_scenes * rollouts * agents * 16
   threaded = {t: timed(t) / t for t in threads if t > 1}  # wall time per call
-  gflop = float("nan")
+  gflop = per_decision = float("nan")
   if flops and rollouts > 1:
     one = make_rollout_fn(model, RolloutConfig(num_rollouts=1), mesh).lower(params, scenes, keys, table).compile()
     f_r, f_1 = _flops(compiled), _flops(one)
-    gflop = (f_r + (NUM_DECISIONS - 2) * rollouts * (f_r - f_1) / (rollouts - 1)) / 1e9
+    body = (f_r - f_1) / (rollouts - 1)  # one decision of one rollout
+    gflop = (f_r + (NUM_DECISIONS - 2) * rollouts * body) / 1e9
+    per_decision = rollouts * body / 1e9
   return dict(preset=preset, agents=agents, rollouts=rollouts, scenes=num_scenes, map_tokens=map_tokens,
               compile_s=compile_s, run_s=best, scenes_per_s=num_scenes / best, agent_steps_per_s=steps / best,
               xla_mem_mib=est, peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-              threaded_run_s=threaded, gflop=gflop)
+              threaded_run_s=threaded, gflop=gflop, gflop_per_decision=per_decision)
 
 
 def _flops(compiled) -> float:
@@ -141,7 +143,8 @@ def main(argv=None) -> int:
     print(f"{preset:5s} agents={agents:4d}{tag} compile={r['compile_s']:7.1f}s run={r['run_s']:8.2f}s "
           f"scenes/s={r['scenes_per_s']:8.3f} agent-steps/s={r['agent_steps_per_s']:10.0f} "
           f"xla_mem={mem}MiB peak_rss={r['peak_rss_mib']:.0f}MiB"
-          + (f" gflop={r['gflop']:.0f} ({r['gflop'] * r['scenes'] / r['run_s']:.1f} GFLOP/s)" if a.flops else "")
+          + (f" gflop={r['gflop']:.0f} ({r['gflop_per_decision']:.1f} per decision of all rollouts; "
+             f"{r['gflop'] * r['scenes'] / r['run_s']:.1f} GFLOP/s)" if a.flops else "")
           + "".join(f" threads={t}: {s:.2f}s per call" for t, s in r["threaded_run_s"].items()), flush=True)
   tiny = [r for r in rows if r["preset"] == "tiny"]
   if tiny and a.rollouts == 32:
