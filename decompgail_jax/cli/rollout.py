@@ -13,9 +13,10 @@ scenario_id [S]) or, for `.binproto` / `.tar.gz`, a WOSAC submission (needs 32 r
 from --metadata, the parameter count from the params). Scene s uses the key fold_in(key(seed),
 s), s its position in the input order, so the output does not depend on --batch-size or --threads.
 Batches are cut to the smallest agent bucket that holds their agents (one compilation per bucket).
---threads batches run at once (default 2 on CPU, where one XLA program leaves the cores part idle
-and two finish in ~0.7 of the time, `bin/benchmark rollout --threads 1,2`; 1 on accelerators);
-the next batch is read and preprocessed meanwhile.
+--threads batches run at once (default 2 on CPU, where one XLA program leaves the cores part idle:
+two take 0.7-0.9 of the time, the more the smaller the scenes, `bin/benchmark rollout --threads 1,2`;
+1 on accelerators); the next batch is read and preprocessed meanwhile, and a bucket's first batch
+(its compile) runs alone.
 """
 from __future__ import annotations
 
