@@ -144,7 +144,7 @@ def main(argv=None) -> int:
           f"scenes/s={r['scenes_per_s']:8.3f} agent-steps/s={r['agent_steps_per_s']:10.0f} "
           f"xla_mem={mem}MiB peak_rss={r['peak_rss_mib']:.0f}MiB"
           + (f" gflop={r['gflop']:.0f} ({r['gflop_per_decision']:.1f} per decision of all rollouts; "
-             f"{r['gflop'] * r['scenes'] / r['run_s']:.1f} GFLOP/s)" if a.flops else "")
+             f"{r['gflop'] / r['run_s']:.1f} GFLOP/s)" if a.flops else "")
           + "".join(f" threads={t}: {s:.2f}s per call" for t, s in r["threaded_run_s"].items()), flush=True)
   tiny = [r for r in rows if r["preset"] == "tiny"]
   if tiny and a.rollouts == 32:

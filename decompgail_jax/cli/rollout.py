@@ -14,8 +14,8 @@ from --metadata, the parameter count from the params). Scene s uses the key fold
 s), s its position in the input order, so the output does not depend on --batch-size or --threads.
 Batches are cut to the smallest agent bucket that holds their agents (one compilation per bucket).
 --threads batches run at once (default 2 on CPU, where one XLA program leaves the cores part idle:
-two take 0.7-0.9 of the time, the more the smaller the scenes, `bin/benchmark rollout --threads 1,2`;
-1 on accelerators); the next batch is read and preprocessed meanwhile, and a bucket's first batch
+two take 0.7-0.9 of the time, the gain largest for small scenes, `bin/benchmark rollout --threads
+1,2`; 1 on accelerators); the next batch is read and preprocessed meanwhile, and a bucket's first batch
 (its compile) runs alone.
 """
 from __future__ import annotations
@@ -186,7 +186,7 @@ def main(argv) -> int:
   if args.batch_size < 0:
     raise UserError(f"--batch-size: must be >= 1, got {args.batch_size}")
   if args.threads < 0:
-    raise UserError(f"--threads: must be >= 1, got {args.threads}")
+    raise UserError(f"--threads: must be >= 1 (0: the default), got {args.threads}")
 
   import jax
 
