@@ -2,6 +2,7 @@
 
   bin/benchmark rollout [--presets nano,tiny] [--agents 32,64,128] [--rollouts 32] [--scenes 1]
       [--map-tokens 2048] [--repeats 2] [--vocab 2048] [--rel-table-points 1024,0] [--threads 1,2] [--flops]
+      [--dot-times 8]
 
 For each preset and agent count: S synthetic scenes (`dummy_scene`: all agents real, M map tokens),
 a random-init policy and a 2048-token kinematic vocabulary; compiles `make_rollout_fn` once
@@ -9,9 +10,12 @@ a random-init policy and a 2048-token kinematic vocabulary; compiles `make_rollo
 scenes/s, agent-steps/s (simulated agents x rollouts x 16 decisions per second), XLA's memory
 estimate of the compiled call (arguments + outputs + temporaries) and the process peak RSS.
 --threads T (T > 1): also T calls at once from T threads (as `bin/rollout --threads` runs batches),
-reported per scene (wall time / T). --flops: XLA's flop count of the whole call and the rate
-achieved; the cost analysis counts the 16-decision scan's body once, so a second program with one
-rollout is lowered (not run) and the per-rollout body, (F(R) - F(1)) / (R - 1), added 14 more times.
+reported per scene (wall time / T). --flops: the call's matmul flops (`jaxpr_flops`: every dot,
+counted through the 16-decision scan and each decision's scan over the decoder blocks; XLA's cost
+analysis counts a loop body once), the rate achieved, and `floor=`: the time those matmuls alone
+take at `gemm_peak_gflops`, a lower bound on any implementation of this model on this machine.
+--dot-times N (implies --flops): `isolated=`, the time of those matmuls when each runs as fast as
+XLA runs that dot alone (everything else free), and the N costliest matmul shapes.
 Peer reference (issue 6): CAT-K's PyTorch SMART-tiny needs ~55 s for 32 rollouts of a 50-agent
 scene with 2121 map tokens on the same 2 cores; the last line is `speedup_vs_catk=<float>` for
 the tiny preset at the agent count closest to 50 (32 rollouts of one scene vs 55 s).
@@ -26,6 +30,8 @@ import time
 
 import jax
 import numpy as np
+
+from decompgail_jax.benchmarks.jaxpr_flops import dot_flops_of, format_rows, isolated_dot_seconds, program_dots
 
 CATK_TINY_32_ROLLOUTS_S = 55.0  # CAT-K SMART-tiny, 32 sequential rollouts, 50 agents, 2121 map tokens, 2 cores
 CATK_AGENTS = 50
@@ -60,11 +66,9 @@ def build(preset: str, agents: int, rollouts: int, num_scenes: int = 1, map_toke
 
 
 def bench_one(preset: str, agents: int, rollouts: int, num_scenes: int, map_tokens: int, vocab: int,
-              repeats: int, rel_table_points: int | None = None, threads: tuple = (1,), flops: bool = False) -> dict:
-  from decompgail_jax.sim.config import RolloutConfig
-  from decompgail_jax.sim.rollout import NUM_DECISIONS, make_rollout_fn
-
-  fn, (params, scenes, keys, table), (model, mesh) = build(preset, agents, rollouts, num_scenes, map_tokens, vocab,
+              repeats: int, rel_table_points: int | None = None, threads: tuple = (1,), flops: bool = False,
+              dot_times: bool = False) -> dict:
+  fn, (params, scenes, keys, table), _ = build(preset, agents, rollouts, num_scenes, map_tokens, vocab,
                                                            rel_table_points)
   t0 = time.perf_counter()
   compiled = fn.lower(params, scenes, keys, table).compile()
@@ -88,23 +92,16 @@ def bench_one(preset: str, agents: int, rollouts: int, num_scenes: int, map_toke
   best = timed(1)
   steps = num_scenes * rollouts * agents * 16
   threaded = {t: timed(t) / t for t in threads if t > 1}  # wall time per call
-  gflop = per_decision = float("nan")
-  if flops and rollouts > 1:
-    one = make_rollout_fn(model, RolloutConfig(num_rollouts=1), mesh).lower(params, scenes, keys, table).compile()
-    f_r, f_1 = _flops(compiled), _flops(one)
-    body = (f_r - f_1) / (rollouts - 1)  # one decision of one rollout
-    gflop = (f_r + (NUM_DECISIONS - 2) * rollouts * body) / 1e9
-    per_decision = rollouts * body / 1e9
+  gflop, isolated, rows = float("nan"), float("nan"), []
+  if flops or dot_times:
+    dots = program_dots(fn, params, scenes, keys, table)
+    gflop = dot_flops_of(dots) / 1e9
+    if dot_times:
+      isolated, rows = isolated_dot_seconds(dots)
   return dict(preset=preset, agents=agents, rollouts=rollouts, scenes=num_scenes, map_tokens=map_tokens,
               compile_s=compile_s, run_s=best, scenes_per_s=num_scenes / best, agent_steps_per_s=steps / best,
               xla_mem_mib=est, peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-              threaded_run_s=threaded, gflop=gflop, gflop_per_decision=per_decision)
-
-
-def _flops(compiled) -> float:
-  cost = compiled.cost_analysis()
-  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  return float(cost.get("flops", float("nan"))) if cost else float("nan")
+              threaded_run_s=threaded, gflop=gflop, isolated_s=isolated, dot_rows=rows)
 
 
 def main(argv=None) -> int:
@@ -120,8 +117,11 @@ def main(argv=None) -> int:
                  help="comma list of ModelConfig.rel_table_points to compare (0 = exact edge embeddings); "
                       "default: the preset's")
   p.add_argument("--threads", default="1", help="comma list: also time T calls at once from T threads (per scene)")
-  p.add_argument("--flops", action="store_true", help="XLA's flop count per call and the rate (one more compile)")
+  p.add_argument("--flops", action="store_true", help="the call's matmul flops, the rate, and their time at gemm peak")
+  p.add_argument("--dot-times", type=int, default=0, metavar="N",
+                 help="also time each matmul shape alone: their total and the N costliest (implies --flops)")
   a = p.parse_args(argv)
+  a.flops = a.flops or a.dot_times > 0
   tables = [int(x) for x in a.rel_table_points.split(",")] if a.rel_table_points else [None]
   try:
     threads = tuple(int(x) for x in a.threads.split(","))
@@ -130,12 +130,14 @@ def main(argv=None) -> int:
   if any(t < 1 for t in threads):
     p.error(f"--threads: counts must be >= 1, got {a.threads!r}")
   from decompgail_jax.benchmarks.roofline import gemm_peak_gflops
-  print(f"gemm_peak_gflops={gemm_peak_gflops():.0f} (a jitted 2048x2048 f32 matmul: this machine's scale)", flush=True)
+  peak = gemm_peak_gflops()
+  print(f"gemm_peak_gflops={peak:.0f} (a jitted 2048x2048 f32 matmul: this machine's scale)", flush=True)
   print(f"devices: {jax.device_count()} x {jax.devices()[0].platform}; rollouts={a.rollouts} scenes={a.scenes} "
         f"map_tokens={a.map_tokens} vocab={a.vocab}", flush=True)
   rows = []
   for preset, agents, tp in itertools.product(a.presets.split(","), (int(x) for x in a.agents.split(",")), tables):
-    r = bench_one(preset, agents, a.rollouts, a.scenes, a.map_tokens, a.vocab, a.repeats, tp, threads, a.flops)
+    r = bench_one(preset, agents, a.rollouts, a.scenes, a.map_tokens, a.vocab, a.repeats, tp, threads, a.flops,
+                  a.dot_times > 0)
     if tp == tables[0]:  # the first setting is the one compared with CAT-K
       rows.append(r)
     mem = "n/a" if r["xla_mem_mib"] is None else f"{r['xla_mem_mib']:.0f}"
@@ -143,15 +145,19 @@ def main(argv=None) -> int:
     print(f"{preset:5s} agents={agents:4d}{tag} compile={r['compile_s']:7.1f}s run={r['run_s']:8.2f}s "
           f"scenes/s={r['scenes_per_s']:8.3f} agent-steps/s={r['agent_steps_per_s']:10.0f} "
           f"xla_mem={mem}MiB peak_rss={r['peak_rss_mib']:.0f}MiB"
-          + (f" gflop={r['gflop']:.0f} ({r['gflop_per_decision']:.1f} per decision of all rollouts; "
-             f"{r['gflop'] / r['run_s']:.1f} GFLOP/s)" if a.flops else "")
+          + (f" matmul_gflop={r['gflop']:.0f} ({r['gflop'] / r['run_s']:.1f} GFLOP/s, floor={r['gflop'] / peak:.2f}s)"
+             if a.flops else "")
+          + (f" isolated={r['isolated_s']:.2f}s" if a.dot_times else "")
           + "".join(f" threads={t}: {s:.2f}s per call" for t, s in r["threaded_run_s"].items()), flush=True)
+    if a.dot_times:
+      print(format_rows(r["dot_rows"], a.dot_times), flush=True)
   tiny = [r for r in rows if r["preset"] == "tiny"]
   if tiny and a.rollouts == 32:
     r = min(tiny, key=lambda r: (abs(r["agents"] - CATK_AGENTS), r["agents"]))
     per_scene = r["run_s"] / r["scenes"]
     print(f"tiny at {r['agents']} agents: {per_scene:.2f} s per scene (32 rollouts) vs CAT-K ~{CATK_TINY_32_ROLLOUTS_S:.0f} s "
-          f"at {CATK_AGENTS} agents")
+          f"at {CATK_AGENTS} agents" + (f"; its matmuls alone take {r['gflop'] / r['scenes'] / peak:.2f} s per scene at "
+                                        f"gemm peak (20x CAT-K: {CATK_TINY_32_ROLLOUTS_S / 20:.2f} s)" if a.flops else ""))
     for t, s in r["threaded_run_s"].items():  # throughput, T scenes in flight: not the single-scene latency
       print(f"threads={t}: {s / r['scenes']:.2f} s per scene, throughput_vs_catk={CATK_TINY_32_ROLLOUTS_S * r['scenes'] / s:.2f}")
     print(f"speedup_vs_catk={CATK_TINY_32_ROLLOUTS_S / per_scene:.2f}")

@@ -2,13 +2,17 @@
 
   bin/benchmark train_step [--presets nano,tiny] [--agents 32,64,128] [--map-tokens 2048]
                            [--batch 1] [--steps 5] [--vocab-size 2048] [--rel-table-points 1024,0]
-                           [--dropout-prng rbg,threefry]
+                           [--dropout-prng rbg,threefry] [--dot-times 8]
 
 Builds dummy scenes (straight-line agents, random map pieces) of the given sizes, compiles the
 jitted, donated BC step over all local devices, and times `--steps` steps after one warm-up.
 Prints one line per (preset, agents): scenes/s, tokens/s (agent x token-step inputs), compile
 seconds, peak memory (device `peak_bytes_in_use` where the backend reports it, else the
-process's max RSS) and XLA's flop count of the step with the rate achieved.
+process's max RSS) and the step's matmul flops (`jaxpr_flops`: every dot of forward, backward and
+update, counted through the scan over the decoder blocks, which XLA's own cost analysis counts once)
+with the rate achieved and `floor=`, the time those matmuls alone take at `gemm_peak_gflops`.
+--dot-times N: `isolated=`, the time of those matmuls when each runs as fast as XLA runs that dot
+alone (everything else free), and the N costliest matmul shapes.
 Peer reference (issue 5): CAT-K's PyTorch SMART-tiny needs 6.27 s per training step (forward,
 backward, AdamW) on one real 50-agent scene with 2121 map tokens on the same 2 cores; the last line
 is `speedup_vs_catk=<float>` for the tiny preset at the agent count closest to 50 (one scene per step).
@@ -24,6 +28,7 @@ import jax
 import ml_collections
 import numpy as np
 
+from decompgail_jax.benchmarks.jaxpr_flops import dot_flops_of, format_rows, isolated_dot_seconds, program_dots
 from decompgail_jax.data.loader import Batch, stack_scenes
 from decompgail_jax.data.scene import dummy_scene
 from decompgail_jax.models.presets import model_config
@@ -75,15 +80,15 @@ def build(preset: str, agents: int, map_tokens: int = 2048, batch: int = 1, voca
 
 
 def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, vocab_size: int,
-          rel_table_points: int | None = None, dropout_prng: str | None = None) -> dict:
+          rel_table_points: int | None = None, dropout_prng: str | None = None, dot_times: bool = False) -> dict:
   step, state, data = build(preset, agents, map_tokens, batch, vocab_size, rel_table_points, dropout_prng)
+  dots = program_dots(step, state, data)
+  gflop = dot_flops_of(dots) / 1e9
+  isolated, rows = isolated_dot_seconds(dots) if dot_times else (float("nan"), [])
   t0 = time.perf_counter()
   step = step.lower(state, data).compile()
   compile_s = time.perf_counter() - t0
   scenes = jax.tree.leaves(data)[0].shape[0]
-  cost = step.cost_analysis()
-  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  gflop = float(cost.get("flops", float("nan"))) / 1e9 if cost else float("nan")
   state, m = step(state, data)  # warm-up
   jax.block_until_ready(m)
   t0 = time.perf_counter()
@@ -95,7 +100,7 @@ def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, voc
   n_params = sum(int(np.size(x)) for x in jax.tree.leaves(state.params))
   return dict(preset=preset, params=n_params, agents=agents, map_tokens=map_tokens, scenes=scenes,
               step_s=dt, scenes_per_s=scenes / dt, tokens_per_s=scenes * agents * 18 / dt,
-              compile_s=compile_s, gflop=gflop, peak_gb=peak / 2**30, peak_kind=kind, loss=float(m["loss"]))
+              compile_s=compile_s, gflop=gflop, isolated_s=isolated, dot_rows=rows, peak_gb=peak / 2**30, peak_kind=kind, loss=float(m["loss"]))
 
 
 def main(argv=None) -> int:
@@ -111,29 +116,36 @@ def main(argv=None) -> int:
                       "default: the preset's")
   p.add_argument("--dropout-prng", default="",
                  help="comma list of train.dropout_prng to compare (rbg, threefry); default: the config's (rbg)")
+  p.add_argument("--dot-times", type=int, default=0, metavar="N",
+                 help="also time each matmul shape alone: their total and the N costliest")
   args = p.parse_args(argv)
   tables = [int(x) for x in args.rel_table_points.split(",")] if args.rel_table_points else [None]
   prngs = args.dropout_prng.split(",") if args.dropout_prng else [None]
   if bad := [x for x in prngs if x is not None and x not in smart_task.DROPOUT_PRNGS]:
     p.error(f"--dropout-prng: unknown {bad} (choose from {', '.join(smart_task.DROPOUT_PRNGS)})")
   from decompgail_jax.benchmarks.roofline import gemm_peak_gflops
-  print(f"gemm_peak_gflops={gemm_peak_gflops():.0f} (a jitted 2048x2048 f32 matmul: this machine's scale)", flush=True)
+  peak = gemm_peak_gflops()
+  print(f"gemm_peak_gflops={peak:.0f} (a jitted 2048x2048 f32 matmul: this machine's scale)", flush=True)
   print(f"# {mesh_lib.describe()}; map tokens {args.map_tokens}; vocab {args.vocab_size}")
   rows = []
   for preset, a, tp, dp in itertools.product(args.presets.split(","), (int(x) for x in args.agents.split(",")), tables,
                                              prngs):
-    r = bench(preset, a, args.map_tokens, args.batch, args.steps, args.vocab_size, tp, dp)
+    r = bench(preset, a, args.map_tokens, args.batch, args.steps, args.vocab_size, tp, dp, args.dot_times > 0)
     if tp == tables[0] and dp == prngs[0]:  # the first setting is the one compared with CAT-K
       rows.append(r)
     tag = ("" if tp is None else f" rel_table_points={tp}") + ("" if dp is None else f" dropout_prng={dp}")
     print(f"{r['preset']:5s} params={r['params']} agents={a:4d}{tag} scenes={r['scenes']} step={r['step_s']:.3f}s "
           f"scenes/s={r['scenes_per_s']:.2f} tokens/s={r['tokens_per_s']:.0f} compile={r['compile_s']:.1f}s "
-          f"peak={r['peak_gb']:.2f}GiB({r['peak_kind']}) loss={r['loss']:.3f} gflop={r['gflop']:.0f} "
-          f"({r['gflop'] / r['step_s']:.0f} GFLOP/s)", flush=True)
+          f"peak={r['peak_gb']:.2f}GiB({r['peak_kind']}) loss={r['loss']:.3f} matmul_gflop={r['gflop']:.1f} "
+          f"({r['gflop'] / r['step_s']:.0f} GFLOP/s, floor={r['gflop'] / peak:.2f}s)"
+          + (f" isolated={r['isolated_s']:.2f}s" if args.dot_times else ""), flush=True)
+    if args.dot_times:
+      print(format_rows(r["dot_rows"], args.dot_times), flush=True)
   tiny = [r for r in rows if r["preset"] == "tiny" and r["scenes"] == 1]
   if tiny:
     r = min(tiny, key=lambda r: (abs(r["agents"] - CATK_AGENTS), r["agents"]))
-    print(f"tiny at {r['agents']} agents: {r['step_s']:.2f} s per step vs CAT-K {CATK_TINY_STEP_S} s at {CATK_AGENTS} agents")
+    print(f"tiny at {r['agents']} agents: {r['step_s']:.2f} s per step vs CAT-K {CATK_TINY_STEP_S} s at {CATK_AGENTS} agents; "
+          f"its matmuls alone take {r['gflop'] / peak:.2f} s at gemm peak (5x CAT-K: {CATK_TINY_STEP_S / 5:.2f} s)")
     print(f"speedup_vs_catk={CATK_TINY_STEP_S / r['step_s']:.2f}")
   else:
     print("speedup_vs_catk=nan (needs the tiny preset and one scene per step)")
