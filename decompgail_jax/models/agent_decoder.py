@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from decompgail_jax.models.graph import nearest, rel_pose
-from decompgail_jax.models.layers import (FourierEmbedding, GraphAttention, MLPEmbedding, MLPLayer, emb_init,
+from decompgail_jax.models.layers import (FourierEmbedding, GraphAttention, MLPEmbedding, MLPLayer, edge_pair, emb_init,
                                           gather_standardized, standardize)
 from decompgail_jax.models.map_encoder import MapFeatures
 from decompgail_jax.models.presets import ModelConfig
@@ -109,15 +109,15 @@ class BlockEdges:
   """What every decoder block attends over (shared by the L blocks), teacher-forced [A, T, ...] or one step [A, ...].
 
   t_nbr i32 [A, T, W]: rows of the block input x.reshape(A * T, H) that are each node's W temporal
-  sources (teacher forcing), or None when they come from the cache (`step`). r_t / r_m / r_a: the
-  standardized edge embeddings [..., K, H]; t_mask / m_mask / a_mask bool [..., K]; m_src: the
-  standardized map sources [..., Km, H]; a_nbr i32 [..., Ka]: rows of x.reshape(-1, H).
+  sources (teacher forcing), or None when they come from the cache (`step`). r_t / r_a: the
+  standardized edge embeddings [..., K, H]; t_mask / m_mask / a_mask bool [..., K]; m_pair: the
+  standardized map sources and map edge embeddings as one `edge_pair` [..., Km, 2H] (static over
+  the blocks); a_nbr i32 [..., Ka]: rows of x.reshape(-1, H).
   """
   t_nbr: jnp.ndarray | None
   r_t: jnp.ndarray
   t_mask: jnp.ndarray
-  m_src: jnp.ndarray
-  r_m: jnp.ndarray
+  m_pair: jnp.ndarray
   m_mask: jnp.ndarray
   a_nbr: jnp.ndarray
   r_a: jnp.ndarray
@@ -140,7 +140,7 @@ class DecoderBlock(nn.Module):
     t_src = standardize(cached) if edges.t_nbr is None else gather_standardized(x.reshape(-1, H), edges.t_nbr)
     x_in = x
     temp = att(False, "temporal_attn")(x, t_src, edges.r_t, edges.t_mask, deterministic)
-    mp = att(True, "map_agent_attn")(temp, edges.m_src, edges.r_m, edges.m_mask, deterministic)
+    mp = att(True, "map_agent_attn")(temp, edges.m_pair, None, edges.m_mask, deterministic)
     out = att(False, "agent_agent_attn")(mp, gather_standardized(mp.reshape(-1, H), edges.a_nbr), edges.r_a,
                                          edges.a_mask, deterministic)
     return out, (x_in, temp, mp, out)
@@ -226,7 +226,7 @@ class AgentDecoder(nn.Module):
     m_idx, m_mask = m_idx.transpose(1, 0, 2), m_mask.transpose(1, 0, 2)
     m_rel = rel_pose(map_feats.pos[m_idx], map_feats.theta[m_idx], pos[:, :, None], head[:, :, None])
     r_m = standardize(self.r_map_emb(m_rel))
-    m_src = gather_standardized(map_feats.feat, m_idx)  # static sources: one gather for all layers
+    m_pair = edge_pair(gather_standardized(map_feats.feat, m_idx), r_m)  # static sources: one gather for all layers
 
     # agent <-> agent, per step
     a_idx, a_mask = jax.vmap(self._a2a_edges, in_axes=(1, 1), out_axes=1)(pos, valid)  # [A, T, Ka]
@@ -236,7 +236,7 @@ class AgentDecoder(nn.Module):
     r_a = standardize(self.r_a2a_emb(a_rel))
 
     t_nbr = jnp.arange(A)[:, None, None] * T + src_c[None]  # [A, T, W] rows of x.reshape(A * T, H)
-    edges = BlockEdges(t_nbr=t_nbr, r_t=r_t, t_mask=t_mask, m_src=m_src, r_m=r_m, m_mask=m_mask, a_nbr=a_nbr,
+    edges = BlockEdges(t_nbr=t_nbr, r_t=r_t, t_mask=t_mask, m_pair=m_pair, m_mask=m_mask, a_nbr=a_nbr,
                        r_a=r_a, a_mask=a_mask)
     x, (_, temps, maps, agents) = self.blocks(x, None, edges, deterministic)
     logits, value = self._heads(x)
@@ -263,12 +263,12 @@ class AgentDecoder(nn.Module):
     m_idx, m_mask = self._map_edges(map_feats, pos, valid)
     r_m = standardize(self.r_map_emb(rel_pose(map_feats.pos[m_idx], map_feats.theta[m_idx], pos[:, None],
                                               head[:, None])))
-    m_src = gather_standardized(map_feats.feat, m_idx)
+    m_pair = edge_pair(gather_standardized(map_feats.feat, m_idx), r_m)
     a_idx, a_mask = self._a2a_edges(pos, valid)
     a_rel = rel_pose(pos[a_idx], head[a_idx], pos[:, None], head[:, None])
     r_a = standardize(self.r_a2a_emb(a_rel))
 
-    edges = BlockEdges(t_nbr=None, r_t=r_t, t_mask=t_mask, m_src=m_src, r_m=r_m, m_mask=m_mask, a_nbr=a_idx,
+    edges = BlockEdges(t_nbr=None, r_t=r_t, t_mask=t_mask, m_pair=m_pair, m_mask=m_mask, a_nbr=a_idx,
                        r_a=r_a, a_mask=a_mask)
     x, (inputs, temps, maps, agents) = self.blocks(x, cache.feats, edges, deterministic)
     logits, value = self._heads(x)

@@ -250,13 +250,20 @@ class _LayerNormParams(nn.Module):
     return self.param("scale", nn.initializers.ones, (dim,)), self.param("bias", nn.initializers.zeros, (dim,))
 
 
+def edge_pair(src_hat, r_hat):
+  """[src_hat | r_hat] on the last axis: [..., K, H], [..., K, R] -> [..., K, H + R], the form
+  `GraphAttention` reads edges in. Build it once where several layers attend over the same edges."""
+  return jnp.concatenate([src_hat, r_hat], -1)
+
+
 class GraphAttention(nn.Module):
   """QCNet-style gated graph attention over fixed-size neighbour sets (smart_catk.md 6.1).
 
   x_dst [..., H]: targets. src_hat [..., K, H]: each target's K source nodes, standardized
-  (`gather_standardized`; for self-attention the targets' own table). r_hat [..., K, H]: the edge
-  embeddings, standardized. mask bool [..., K]. Self-attention shares one pre-LN for targets and
-  sources; bipartite uses two.
+  (`gather_standardized`; for self-attention the targets' own table). r_hat [..., K, R]: the edge
+  embeddings, standardized; or r_hat=None and src_hat = `edge_pair(src_hat, r_hat)` [..., K, H + R]
+  (then H = `hidden`). mask bool [..., K]. Self-attention shares one pre-LN for targets and sources;
+  bipartite uses two.
 
   The math is the reference's: q = W_q LN(x_dst), k_j = W_k LN(x_j) + W_kr LN(r_j),
   v_j = W_v LN(x_j) + W_vr LN(r_j), softmax over neighbours, gated update, FFN. It is evaluated
@@ -264,7 +271,9 @@ class GraphAttention(nn.Module):
   (g_r W_kr^T q) . r_hat_j + (a term constant over j, which the softmax cancels), and
   sum_j a_j v_j = W_v (g_s sum_j a_j x_hat_j + b_s sum_j a_j) + (the same for r) + biases.
   Keys and values are never formed per edge: per layer each edge costs 4 x heads x H multiply-adds
-  instead of 4 x H^2, and the standardized edge tensors are shared by all layers.
+  instead of 4 x H^2, and the standardized edge tensors are shared by all layers. Sources and edge
+  embeddings are read as one [..., K, H + R] tensor: two per-edge contractions of width H + R run
+  faster on XLA's CPU than four of width H (they are thin: `heads` columns).
   """
   hidden: int
   num_heads: int
@@ -276,7 +285,9 @@ class GraphAttention(nn.Module):
   def __call__(self, x_dst, src_hat, r_hat, mask, deterministic: bool = True):
     nh, d = self.num_heads, self.head_dim
     nd = nh * d
-    H, R = src_hat.shape[-1], r_hat.shape[-1]
+    H = self.hidden if r_hat is None else src_hat.shape[-1]  # the sources' width
+    e = src_hat if r_hat is None else edge_pair(src_hat, r_hat)
+    R = e.shape[-1] - H
     g_d, b_d = _LayerNormParams(name="ln_dst")(x_dst.shape[-1])
     g_s, b_s = _LayerNormParams(name="ln_src")(H) if self.bipartite else (g_d, b_d)
     g_r, b_r = _LayerNormParams(name="ln_r")(R)
@@ -284,18 +295,20 @@ class GraphAttention(nn.Module):
     w_v, b_v = _DenseParams(nd, name="v")(H)
     w_kr, _ = _DenseParams(nd, use_bias=False, name="k_r")(R)
     w_vr, b_vr = _DenseParams(nd, name="v_r")(R)
+    # the source and edge LayerNorm scales folded into the stacked key / value weights [H + R, nh, d]
+    g = jnp.concatenate([g_s, g_r])[:, None, None]
+    w_kc = jnp.concatenate([w_k, w_kr]).reshape(H + R, nh, d) * g
+    w_vc = jnp.concatenate([w_v, w_vr]).reshape(H + R, nh, d) * g
+    b_c = (b_s @ w_v + b_r @ w_vr + b_v + b_vr).reshape(nh, d)  # what a unit of attention mass adds
     xd = standardize(x_dst) * g_d + b_d
     q = dense(nd, name="q")(xd).reshape(xd.shape[:-1] + (nh, d)) / math.sqrt(d)
-    qk = jnp.einsum("...hd,ihd->...hi", q, w_k.reshape(H, nh, d)) * g_s  # [..., nh, H]
-    qr = jnp.einsum("...hd,ihd->...hi", q, w_kr.reshape(R, nh, d)) * g_r
-    scores = jnp.einsum("...ki,...hi->...kh", src_hat, qk) + jnp.einsum("...ki,...hi->...kh", r_hat, qr)
+    qk = jnp.einsum("...hd,ihd->...hi", q, w_kc)  # [..., nh, H + R]
+    scores = jnp.einsum("...ki,...hi->...kh", e, qk)
     alpha = masked_softmax(scores, mask[..., None], axis=-2)
     alpha = nn.Dropout(self.dropout)(alpha, deterministic=deterministic)
     tot = alpha.sum(-2)[..., None]  # [..., nh, 1]: 1, or 0 for a target without neighbours
-    rho_s = jnp.einsum("...kh,...ki->...hi", alpha, src_hat) * g_s + tot * b_s
-    rho_r = jnp.einsum("...kh,...ki->...hi", alpha, r_hat) * g_r + tot * b_r
-    agg = (jnp.einsum("...hi,ihd->...hd", rho_s, w_v.reshape(H, nh, d))
-           + jnp.einsum("...hi,ihd->...hd", rho_r, w_vr.reshape(R, nh, d)) + tot * (b_v + b_vr).reshape(nh, d))
+    rho = jnp.einsum("...kh,...ki->...hi", alpha, e)  # [..., nh, H + R]
+    agg = jnp.einsum("...hi,ihd->...hd", rho, w_vc) + tot * b_c
     agg = agg.reshape(xd.shape[:-1] + (nd,))
     gate = nn.sigmoid(dense(nd, name="gate")(jnp.concatenate([agg, xd], -1)))
     upd = agg + gate * (dense(nd, name="self")(xd) - agg)
