@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from decompgail_jax.models.graph import nearest, rel_pose
-from decompgail_jax.models.layers import GraphAttention, gather_standardized, masked_softmax, standardize
+from decompgail_jax.models.layers import GraphAttention, edge_pair, gather_standardized, masked_softmax, standardize
 
 
 def test_masked_softmax():
@@ -119,6 +119,9 @@ def test_graph_attention_equals_direct_keys_and_values():
     got = np.asarray(_attend(layer, p, x, src, nbr, r, mask))
     want = _reference_attention(p, x, src, np.asarray(nbr), r, np.asarray(mask), bipartite, 4, 4)
     np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-4)
+    # sources and edges given as one edge_pair tensor: the same computation
+    paired = layer.apply(p, x, edge_pair(gather_standardized(src, nbr), standardize(r)), None, mask)
+    np.testing.assert_array_equal(np.asarray(paired), got)
 
 
 def test_hermite_lookup_exact_on_integers_and_accurate_for_smooth_functions():

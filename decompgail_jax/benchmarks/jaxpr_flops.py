@@ -5,8 +5,8 @@ loops (the rollout's 16-decision scan, each decision's scan over the decoder blo
 the blocks and its backward pass), so its totals are several times too low. Here every
 `dot_general` in the jaxpr is counted as 2 x batch x M x N x K flops and multiplied by the lengths of
 the scans around it; nested jaxprs (jit, custom_jvp / custom_vjp, remat, shard_map) are walked.
-Only matmuls are counted: they are the work no implementation of the same model can skip, so
-`flops / gemm_peak` is a floor on the program's run time on a machine.
+Only matmuls are counted: they are the bulk of the work, so `flops / gemm_peak` is a floor on the
+run time of the program as written (another formulation of the same model may need fewer).
 
   dot_flops(fn, *args, by_scope=None) -> float
   isolated_dot_seconds(program_dots(fn, *args)) -> (seconds, rows per distinct shape)

@@ -13,7 +13,7 @@ estimate of the compiled call (arguments + outputs + temporaries) and the proces
 reported per scene (wall time / T). --flops: the call's matmul flops (`jaxpr_flops`: every dot,
 counted through the 16-decision scan and each decision's scan over the decoder blocks; XLA's cost
 analysis counts a loop body once), the rate achieved, and `floor=`: the time those matmuls alone
-take at `gemm_peak_gflops`, a lower bound on any implementation of this model on this machine.
+take at `gemm_peak_gflops`, a lower bound on this program's run time on this machine.
 --dot-times N (implies --flops): `isolated=`, the time of those matmuls when each runs as fast as
 XLA runs that dot alone (everything else free), and the N costliest matmul shapes.
 Peer reference (issue 6): CAT-K's PyTorch SMART-tiny needs ~55 s for 32 rollouts of a 50-agent

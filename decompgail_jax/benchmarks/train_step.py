@@ -100,7 +100,8 @@ def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, voc
   n_params = sum(int(np.size(x)) for x in jax.tree.leaves(state.params))
   return dict(preset=preset, params=n_params, agents=agents, map_tokens=map_tokens, scenes=scenes,
               step_s=dt, scenes_per_s=scenes / dt, tokens_per_s=scenes * agents * 18 / dt,
-              compile_s=compile_s, gflop=gflop, isolated_s=isolated, dot_rows=rows, peak_gb=peak / 2**30, peak_kind=kind, loss=float(m["loss"]))
+              compile_s=compile_s, gflop=gflop, isolated_s=isolated, dot_rows=rows, peak_gb=peak / 2**30,
+              peak_kind=kind, loss=float(m["loss"]))
 
 
 def main(argv=None) -> int:
