@@ -67,15 +67,18 @@ def _walk(jaxpr, scope: str, mult: float, out: list) -> None:
         _walk(j, sc, mult * n, out)
 
 
-def program_dots(fn, *args, **kwargs) -> list:
-  """[(scope, dot_general eqn, times it runs)] of one call fn(*args, **kwargs) (traced, not run)."""
-  if hasattr(fn, "trace"):  # a jitted function: trace it as it is (its own jit options included)
-    jaxpr = fn.trace(*args, **kwargs).jaxpr
-  else:
-    jaxpr = jax.make_jaxpr(fn)(*args, **kwargs)
+def jaxpr_dots(jaxpr) -> list:
+  """[(scope, dot_general eqn, times it runs)] of a (closed) jaxpr, e.g. `jax.jit(f).trace(*args).jaxpr`."""
   out = []
   _walk(jaxpr, "", 1.0, out)
   return out
+
+
+def program_dots(fn, *args, **kwargs) -> list:
+  """`jaxpr_dots` of one call fn(*args, **kwargs) (traced, not run)."""
+  if hasattr(fn, "trace"):  # a jitted function: trace it as it is (its own jit options included)
+    return jaxpr_dots(fn.trace(*args, **kwargs).jaxpr)
+  return jaxpr_dots(jax.make_jaxpr(fn)(*args, **kwargs))
 
 
 def jaxpr_dot_flops(jaxpr, by_scope: dict | None = None) -> float:
@@ -84,9 +87,7 @@ def jaxpr_dot_flops(jaxpr, by_scope: dict | None = None) -> float:
   by_scope: if given, filled with {name-stack scope of each dot: flops} (Flax module paths, e.g.
   "rollout_program/.../blocks/map_agent_attn"). A while loop's trip count is not in the jaxpr:
   matmuls inside one raise ValueError rather than guess."""
-  dots = []
-  _walk(jaxpr, "", 1.0, dots)
-  return _total(dots, by_scope)
+  return _total(jaxpr_dots(jaxpr), by_scope)
 
 
 def dot_flops_of(dots, by_scope: dict | None = None) -> float:

@@ -31,7 +31,7 @@ import time
 import jax
 import numpy as np
 
-from decompgail_jax.benchmarks.jaxpr_flops import dot_flops_of, format_rows, isolated_dot_seconds, program_dots
+from decompgail_jax.benchmarks.jaxpr_flops import dot_flops_of, format_rows, isolated_dot_seconds, jaxpr_dots
 
 CATK_TINY_32_ROLLOUTS_S = 55.0  # CAT-K SMART-tiny, 32 sequential rollouts, 50 agents, 2121 map tokens, 2 cores
 CATK_AGENTS = 50
@@ -71,7 +71,8 @@ def bench_one(preset: str, agents: int, rollouts: int, num_scenes: int, map_toke
   fn, (params, scenes, keys, table), _ = build(preset, agents, rollouts, num_scenes, map_tokens, vocab,
                                                            rel_table_points)
   t0 = time.perf_counter()
-  compiled = fn.lower(params, scenes, keys, table).compile()
+  traced = fn.trace(params, scenes, keys, table)
+  compiled = traced.lower().compile()
   compile_s = time.perf_counter() - t0
   mem = compiled.memory_analysis()
   est = None
@@ -94,7 +95,7 @@ def bench_one(preset: str, agents: int, rollouts: int, num_scenes: int, map_toke
   threaded = {t: timed(t) / t for t in threads if t > 1}  # wall time per call
   gflop, isolated, rows = float("nan"), float("nan"), []
   if flops or dot_times:
-    dots = program_dots(fn, params, scenes, keys, table)
+    dots = jaxpr_dots(traced.jaxpr)
     gflop = dot_flops_of(dots) / 1e9
     if dot_times:
       isolated, rows = isolated_dot_seconds(dots)

@@ -28,7 +28,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from decompgail_jax.benchmarks.jaxpr_flops import dot_flops_of, format_rows, isolated_dot_seconds, program_dots
+from decompgail_jax.benchmarks.jaxpr_flops import dot_flops_of, format_rows, isolated_dot_seconds, jaxpr_dots
 from decompgail_jax.data.loader import Batch, stack_scenes
 from decompgail_jax.data.scene import dummy_scene
 from decompgail_jax.models.presets import model_config
@@ -82,12 +82,13 @@ def build(preset: str, agents: int, map_tokens: int = 2048, batch: int = 1, voca
 def bench(preset: str, agents: int, map_tokens: int, batch: int, steps: int, vocab_size: int,
           rel_table_points: int | None = None, dropout_prng: str | None = None, dot_times: bool = False) -> dict:
   step, state, data = build(preset, agents, map_tokens, batch, vocab_size, rel_table_points, dropout_prng)
-  dots = program_dots(step, state, data)
+  t0 = time.perf_counter()
+  traced = step.trace(state, data)
+  step = traced.lower().compile()
+  compile_s = time.perf_counter() - t0
+  dots = jaxpr_dots(traced.jaxpr)
   gflop = dot_flops_of(dots) / 1e9
   isolated, rows = isolated_dot_seconds(dots) if dot_times else (float("nan"), [])
-  t0 = time.perf_counter()
-  step = step.lower(state, data).compile()
-  compile_s = time.perf_counter() - t0
   scenes = jax.tree.leaves(data)[0].shape[0]
   state, m = step(state, data)  # warm-up
   jax.block_until_ready(m)
