@@ -39,3 +39,18 @@ def test_small_gaps_are_called_noise():
   assert report.verdict(0.001).startswith("not distinguishable")
   assert report.verdict(-0.02) == "NOT supported"
   assert report.verdict(0.02, spread=0.02).startswith("not distinguishable")
+
+
+def test_spread_claims_average_over_seed_logs(tmp_path):
+  """With every seed's training log the spread claim uses their mean, not the first seed's alone."""
+  kw = dict(baselines={"Log replay": _ev(0.9)}, bc=_ev(0.70),
+            runs={"DecompGAIL": [_ev(0.75), _ev(0.76)], "PS-GAIL (5)": [_ev(0.72), _ev(0.72)]},
+            logs={"DecompGAIL": _log(0.05), "PS-GAIL (5)": _log(0.1)}, seeds=[0, 1],
+            figures={"stability": str(tmp_path / "s.png")}, timings={"total": 1.0}, settings={"seeds": [0, 1]})
+  one = open(report.write_report(str(tmp_path / "a.md"), **kw)).read()
+  assert "variance than PS-GAIL (5) (paper Figure 3)**: supported: mean policy-score std over the second half " \
+         "of training 0.050 vs 0.100." in one
+  seeds = {"DecompGAIL": [_log(0.05), _log(0.35)], "PS-GAIL (5)": [_log(0.1), _log(0.1)]}
+  both = open(report.write_report(str(tmp_path / "b.md"), seed_logs=seeds, **kw)).read()
+  assert "variance than PS-GAIL (5) (paper Figure 3)**: NOT supported: mean policy-score std over the second " \
+         "half of training 0.200 vs 0.100 (mean over 2 seeds)." in both

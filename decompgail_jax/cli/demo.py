@@ -120,16 +120,17 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
     wait(f"fine-tune {name}")
     return pl.train_gail(cfg, name, spec, seed, bc_dir)
 
-  runs, logs, last_dirs = {}, {}, {}
+  from decompgail_jax.viz.figures import read_jsonl
+  runs, logs, seed_logs, last_dirs = {}, {}, {}, {}
   for name, spec in cfg.methods.items():
-    runs[name] = []
+    runs[name], seed_logs[name] = [], []
     for seed in seeds:
       wd, params = timed(f"fine-tune {name}", fine_tune, name, spec, seed)
       last_dirs.setdefault(name, wd)
+      seed_logs[name].append(read_jsonl(os.path.join(wd, "metrics.jsonl")))
       runs[name].append(policy_eval(f"{pl.run_slug(name)}_seed{seed}", lambda p=params: p,
                                     {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)}))
-    from decompgail_jax.viz.figures import read_jsonl
-    logs[name] = read_jsonl(os.path.join(last_dirs[name], "metrics.jsonl"))
+    logs[name] = seed_logs[name][0]  # the first seed's: the stability figure and the figures' run
 
   fig_dir = os.path.join(cfg.workdir, "figures")
   figures = {}
@@ -146,7 +147,8 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
               "rollouts per scene": int(cfg.num_rollouts), "BC updates": int(cfg.bc_steps),
               "fine-tune iterations": int(cfg.gail_iterations), "tracks per scene (max)": int(cfg.max_tracks)}
   out = report.write_report(os.path.join(cfg.workdir, "report.md"), baselines=baselines, bc=bc_eval, runs=runs,
-                            logs=logs, seeds=seeds, figures=figures, timings=timings, settings=settings)
+                            logs=logs, seeds=seeds, figures=figures, timings=timings, settings=settings,
+                            seed_logs=seed_logs)
   pl.log(f"report: {out} ({timings['total']:.0f} s in all)")
   with open(out) as f:
     text = f.read()

@@ -35,8 +35,11 @@ def verdict(gap: float, spread: float = 0.0) -> str:
 
 
 def claims_paragraph(bc: dict, runs: Mapping[str, Sequence[dict]], logs: Mapping[str, Sequence[dict]],
-                     seeds: Sequence[int]) -> str:
-  """Plain statements of what the numbers do and do not support (differences against the seed spread)."""
+                     seeds: Sequence[int], seed_logs: Mapping[str, Sequence[Sequence[dict]]] | None = None) -> str:
+  """Plain statements of what the numbers do and do not support (differences against the seed spread).
+
+  logs: one training log per method (the figure's); seed_logs: every seed's log per method, which
+  the discriminator-spread claims average over when given."""
   lines = []
   dm, ds = _mean_std(runs["DecompGAIL"], _meta) if "DecompGAIL" in runs else (float("nan"), 0.0)
   b = _meta(bc)
@@ -49,18 +52,23 @@ def claims_paragraph(bc: dict, runs: Mapping[str, Sequence[dict]], logs: Mapping
       continue
     pm, ps = _mean_std(evs, _meta)
     lines.append(f"- **DecompGAIL beats {name} (paper Q1)**: {verdict(dm - pm, max(ds, ps))}: {dm:.4f} vs {pm:.4f}.")
-  # Stability: the discriminator's policy-score spread (Figure 3) over the second half of training.
+  # Stability: the discriminator's policy-score spread (Figure 3) over the second half of training,
+  # averaged over the seeds' training logs when they are given (else the one log per method).
   def late_std(recs):
     v = [r["disc/policy_score_std"] for r in recs if "disc/policy_score_std" in r]
     return float(np.mean(v[len(v) // 2:])) if v else float("nan")
-  if "DecompGAIL" in logs:
-    d_std = late_std(logs["DecompGAIL"])
-    for name, recs in logs.items():
+  by_seed = seed_logs if seed_logs else {k: [v] for k, v in logs.items()}
+  pooled = lambda name: float(np.mean([late_std(r) for r in by_seed[name]]))
+  if "DecompGAIL" in by_seed:
+    d_std = pooled("DecompGAIL")
+    n_logs = len(by_seed["DecompGAIL"])
+    over = f" (mean over {n_logs} seeds)" if n_logs > 1 else ""
+    for name in by_seed:
       if name.startswith("PS-GAIL"):
-        p_std = late_std(recs)
+        p_std = pooled(name)
         v = "supported" if d_std < 0.8 * p_std else ("NOT supported" if d_std > 1.25 * p_std else "not distinguishable")
         lines.append(f"- **Lower discriminator-score variance than {name} (paper Figure 3)**: {v}: "
-                     f"mean policy-score std over the second half of training {d_std:.3f} vs {p_std:.3f}.")
+                     f"mean policy-score std over the second half of training {d_std:.3f} vs {p_std:.3f}{over}.")
   if "PS-GAIL (all)" in runs and "PS-GAIL (5)" in runs:
     a, k5 = _mean_std(runs["PS-GAIL (all)"], _meta)[0], _mean_std(runs["PS-GAIL (5)"], _meta)[0]
     lines.append(f"- **PS-GAIL degrades as the neighbourhood grows (irrelevant interaction misguidance)**: {verdict(k5 - a)}: "
@@ -73,7 +81,8 @@ def claims_paragraph(bc: dict, runs: Mapping[str, Sequence[dict]], logs: Mapping
 
 def write_report(path: str, *, baselines: Mapping[str, dict], bc: dict, runs: Mapping[str, Sequence[dict]],
                  logs: Mapping[str, Sequence[dict]], seeds: Sequence[int], figures: Mapping[str, str],
-                 timings: Mapping[str, float], settings: Mapping[str, object]) -> str:
+                 timings: Mapping[str, float], settings: Mapping[str, object],
+                 seed_logs: Mapping[str, Sequence[Sequence[dict]]] | None = None) -> str:
   names, rows = [], []
   for name, ev in baselines.items():
     names.append(name)
@@ -106,7 +115,7 @@ def write_report(path: str, *, baselines: Mapping[str, dict], bc: dict, runs: Ma
     out += ["## Scene and interaction realism around the ego (paper Figures 6-7 layout)", "",
             "The ego (SDC, cyan edge) is coloured by its scene realism S_t; its neighbours by their interaction "
             "realism I_t^ij with the ego.", "", f"![realism]({rel(figures['realism'])})", ""]
-  out += ["## What the numbers support", "", claims_paragraph(bc, runs, logs, seeds), "",
+  out += ["## What the numbers support", "", claims_paragraph(bc, runs, logs, seeds, seed_logs), "",
           "## Time on this machine", ""]
   out += [f"- {k}: {v:.0f} s" for k, v in timings.items()]
   out.append("")
