@@ -68,7 +68,10 @@ def _walk(jaxpr, scope: str, mult: float, out: list) -> None:
 
 
 def jaxpr_dots(jaxpr) -> list:
-  """[(scope, dot_general eqn, times it runs)] of a (closed) jaxpr, e.g. `jax.jit(f).trace(*args).jaxpr`."""
+  """[(scope, dot_general eqn, times it runs)] of a (closed) jaxpr, e.g. `jax.jit(f).trace(*args).jaxpr`.
+
+  Scans count `length` times, a cond its costliest branch; a while loop's trip count is not in the
+  jaxpr, so matmuls inside one raise ValueError rather than guess."""
   out = []
   _walk(jaxpr, "", 1.0, out)
   return out
@@ -81,21 +84,9 @@ def program_dots(fn, *args, **kwargs) -> list:
   return jaxpr_dots(jax.make_jaxpr(fn)(*args, **kwargs))
 
 
-def jaxpr_dot_flops(jaxpr, by_scope: dict | None = None) -> float:
-  """Matmul flops of a (closed) jaxpr; scans count length times, a cond its costliest branch.
-
-  by_scope: if given, filled with {name-stack scope of each dot: flops} (Flax module paths, e.g.
-  "rollout_program/.../blocks/map_agent_attn"). A while loop's trip count is not in the jaxpr:
-  matmuls inside one raise ValueError rather than guess."""
-  return _total(jaxpr_dots(jaxpr), by_scope)
-
-
 def dot_flops_of(dots, by_scope: dict | None = None) -> float:
-  """Matmul flops of `program_dots`' list (optionally by scope, as `jaxpr_dot_flops`)."""
-  return _total(dots, by_scope)
-
-
-def _total(dots, by_scope):
+  """Matmul flops of a `jaxpr_dots` list. by_scope: if given, filled with {name-stack scope of each
+  dot: flops} (Flax module paths, e.g. "rollout_program/.../blocks/map_agent_attn")."""
   total = 0.0
   for scope, eqn, mult in dots:
     f = mult * _dot_general_flops(eqn)
@@ -107,7 +98,7 @@ def _total(dots, by_scope):
 
 def dot_flops(fn, *args, by_scope: dict | None = None, **kwargs) -> float:
   """Matmul flops of one call fn(*args, **kwargs) (traced, not run); fn jitted or not."""
-  return _total(program_dots(fn, *args, **kwargs), by_scope)
+  return dot_flops_of(program_dots(fn, *args, **kwargs), by_scope)
 
 
 def isolated_dot_seconds(dots, repeats: int = 5) -> tuple[float, list]:
