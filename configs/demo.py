@@ -60,6 +60,10 @@ def get_config(arg=None):
   # idle while it trains), else 0. On 2 CPU cores the study's own programs keep both cores busy and
   # the background slowed BC as much as it saved later (README).
   c.compile_ahead = -1
+  # The BC policy the fine-tunes start from: a shipped one by name (decompgail_jax.pretrained; its
+  # recipe is configs/bc_shipped.py), or "" to BC-pretrain the nano preset here (bin/demo --retrain-bc,
+  # and the smoke / long variants) with the bc_* settings below.
+  c.bc_init = "" if long else "bc_nano_synthetic"
   # BC pretraining of the nano preset; bc_eval: a validation loss at the last update.
   c.bc_steps = 10 if quick else 150 if long else 120
   c.bc_batch = 2 if quick else 4
@@ -102,6 +106,7 @@ def get_config(arg=None):
     c.rollout_batch = 1  # two batches: the threaded path (parallel = 2) runs
     c.fast_compile = True
     c.compile_ahead = 1  # tests/test_demo_pipeline.py checks what it compiles
+    c.bc_init = ""  # the smoke model is smaller than the shipped one
     c.bc_steps = 2
     c.bc_batch = 2
     c.bc_eval = False

@@ -4,16 +4,15 @@ on the full temporal -> map -> agent-agent features; everything else as configs/
   bin/train_gail --config configs/ps_gail.py:CACHE_ROOT,k5 --init runs/bc_nano --workdir runs/ps_gail_k5
 
 Neighbour-count variants of the stability study (Figure 3): `all` (default: every agent within
-60 m), `k5`, `k10` (or disc.k_neighbours=N). Also `womd`, `wgan_gp` / `r1` / `r2`, `no_social`, ...
+60 m), `k5`, `k10` (or disc.k_neighbours=N). `policy_backbone` (disc.backbone=policy) builds the
+discriminator as the paper describes it: the policy's agent decoder, initialised from the BC
+checkpoint, with a binary head instead of the action head (`models.policy_discriminator`); the
+default is a separate 2-block network. Also `womd`, `wgan_gp` / `r1` / `r2`, `no_social`, ... in
+any order (see configs/decompgail.py and `decompgail_jax.train.gail_config`).
 """
 
 from decompgail_jax.train.gail_config import gail_config
-from decompgail_jax.data.config import womd_data_config
-
 
 
 def get_config(arg=None):
-  c = gail_config(arg, "ps_gail")
-  if "womd" in (arg or "").split(","):
-    c.data = womd_data_config()  # as configs/bc_tiny_womd.py, so its checkpoint restores
-  return c
+  return gail_config(arg, "ps_gail")

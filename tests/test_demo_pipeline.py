@@ -1,5 +1,5 @@
 """bin/demo end to end at the smallest sizes (configs/demo.py:smoke; issue #8): synthetic splits,
-caches, both baselines, BC, the three fine-tunes from the same BC checkpoint, their evaluations and
+caches, the four baselines, BC, the three fine-tunes from the same BC checkpoint, their evaluations and
 runs/demo/report.md with every section, into a tmp folder (never the repository's data/ or runs/).
 
 The study runs twice in a subprocess with one CPU device (tests/conftest.py gives this process 8
@@ -21,8 +21,10 @@ pytestmark = pytest.mark.slow  # about 5-10 min on 2 busy CPU cores, XLA compila
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 METHODS = {"DecompGAIL": "decompgail", "PS-GAIL (all)": "ps_gail_all", "PS-GAIL (5)": "ps_gail_5"}
-ROWS = ["Log replay", "Constant velocity", "BC (w/o DecompGAIL)", *METHODS]
-EVALS = ["log_replay", "constant_velocity", "bc"] + [f"{slug}_seed0" for slug in METHODS.values()]
+BASELINES = ["Log replay", "Tokenized log", "Stand-still", "Constant velocity"]
+ROWS = [*BASELINES, "BC (w/o DecompGAIL)", *METHODS]
+EVALS = ["log_replay", "tokenized_log", "stand_still", "constant_velocity", "bc"] + \
+    [f"{slug}_seed0" for slug in METHODS.values()]
 SECTIONS = ["## Settings", "## Realism on the synthetic validation split (paper Table 2 layout)",
             "## Training stability (paper Figure 3 layout)",
             "## Per-agent rewards in a DecompGAIL rollout (paper Figure 5 layout)",
@@ -120,14 +122,15 @@ def test_report_has_every_section(demo):
 
 def test_table_has_a_row_per_model_matching_the_evaluations(demo):
   rows = _table(demo["report"])
-  assert list(rows)[:3] == ROWS[:3] and sorted(rows) == sorted(ROWS)
+  assert list(rows)[:5] == ROWS[:5] and sorted(rows) == sorted(ROWS)
   header = next(l for l in demo["report"].splitlines() if l.startswith("| Model"))
   assert "Metametric" in header and "minADE" in header
   for name, cells in rows.items():
     assert len(cells) == 7, (name, cells)
     values = [float(c.strip("*")) for c in cells]
     assert all(math.isfinite(v) for v in values), (name, cells)
-  for name, slug in [("Log replay", "log_replay"), ("BC (w/o DecompGAIL)", "bc")] + \
+  for name, slug in [("Log replay", "log_replay"), ("Tokenized log", "tokenized_log"), ("Stand-still", "stand_still"),
+                     ("BC (w/o DecompGAIL)", "bc")] + \
                     [(m, f"{s}_seed0") for m, s in METHODS.items()]:
     ev = json.loads((demo["run"] / "eval" / f"{slug}.json").read_text())
     assert float(rows[name][0].strip("*")) == pytest.approx(ev["buckets"]["realism_meta_metric"], abs=5e-5)
@@ -143,6 +146,11 @@ def test_evaluations_hold_metametrics_in_0_1(demo):
     assert len(ev["scenarios"]) == 2 and ev["demo"]["num_rollouts"] == 2
   lr = json.loads((demo["run"] / "eval" / "log_replay.json").read_text())["buckets"]
   assert lr["min_ade"] == pytest.approx(0.0, abs=1e-4)  # log replay reproduces the log
+  tl = json.loads((demo["run"] / "eval" / "tokenized_log.json").read_text())["buckets"]
+  ss = json.loads((demo["run"] / "eval" / "stand_still.json").read_text())["buckets"]
+  # the tokenized log is the log within tokenization error (it was 21 m when ended tracks jumped to (0, 0)),
+  # far closer than an agent that never moves
+  assert 0.0 < tl["min_ade"] < 0.5 and ss["min_ade"] > 2 * tl["min_ade"], (tl["min_ade"], ss["min_ade"])
 
 
 def test_every_linked_image_is_a_real_png(demo):

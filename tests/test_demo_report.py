@@ -1,5 +1,7 @@
 """The demo report: every section is written and the claims follow the numbers (not hard-coded)."""
 
+import math
+
 from decompgail_jax.demo import report
 
 
@@ -54,3 +56,29 @@ def test_spread_claims_average_over_seed_logs(tmp_path):
   both = open(report.write_report(str(tmp_path / "b.md"), seed_logs=seeds, **kw)).read()
   assert "variance than PS-GAIL (5) (paper Figure 3)**: NOT supported: mean policy-score std over the second " \
          "half of training 0.200 vs 0.100 (mean over 2 seeds)." in both
+
+
+def _table_rows(text):
+  rows = {}
+  for line in text.splitlines():
+    if line.startswith("| ") and not line.startswith("| Model"):
+      cells = [c.strip() for c in line.strip().strip("|").split("|")]
+      rows[cells[0]] = cells[1:]
+  return rows
+
+
+def test_baseline_rows_in_order_with_finite_numbers(tmp_path):
+  from decompgail_jax.demo import pipeline
+  baselines = {label: _ev(m) for (_, label), m in zip(pipeline.BASELINES, (0.9, 0.85, 0.4, 0.5))}
+  path = report.write_report(str(tmp_path / "r.md"), baselines=baselines, bc=_ev(0.70),
+                             runs={"DecompGAIL": [_ev(0.75)]}, logs={"DecompGAIL": _log(0.05)}, seeds=[0],
+                             figures={}, timings={"total": 1.0}, settings={})
+  text = open(path).read()
+  rows = _table_rows(text)
+  assert list(rows) == ["Log replay", "Tokenized log", "Stand-still", "Constant velocity", "BC (w/o DecompGAIL)",
+                        "DecompGAIL"]
+  assert [float(rows[n][0].strip("*")) for n in ("Tokenized log", "Stand-still")] == [0.85, 0.4]
+  assert all(math.isfinite(float(c.strip("*"))) for r in rows.values() for c in r)  # float("–") would raise
+  # every baseline is explained under the table, in the table's order
+  notes = [text.index(f"- {n}: ") for n in baselines]
+  assert notes == sorted(notes) and notes[0] > text.index("| Constant velocity |")

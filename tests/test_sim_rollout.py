@@ -2,6 +2,7 @@
 
 One small policy (nano preset cut to 2 agent layers, 1 map layer, 8 Fourier bands, V = 64) and one
 batch of 8 scenes (8 agent slots, 6 real agents, 32 map tokens), compiled once per mode and shared.
+Scene 5 has tracks that end mid-future (one mid-token), a gap and a late start, far from (0, 0).
 """
 from __future__ import annotations
 
@@ -28,7 +29,12 @@ from decompgail_jax.xla_options import FAST_COMPILE
 S, A, M, R, V = 8, 8, 32, 4, 64
 FAST = FAST_COMPILE  # faster XLA compiles for tests
 HIDDEN = 5      # scenes 1 and 2: agent 5 is real but invalid at the current step
-GAP = (4, 2)    # scene 4, agent 2: a gap at steps 40..52 (log tokens 7..10 invalid)
+GAP = (4, 2)    # scene 4, agent 2: a gap at steps 40..52 (filled by the tokenizer: every log token valid)
+ENDING = 5      # scene 5: smooth tracks far from the origin; first invalid step of the tracks that end:
+ENDS = {0: 63, 1: 33, 2: 71, 4: 86}
+ENDING_GAP = (2, 40, 44)  # agent 2 also has a gap at steps 40..43
+LATE = (3, 7)   # agent 3 is first seen at step 7
+OFFSET = np.array([3000.0, -1200.0])
 
 
 def _scene(seed: int, index: int) -> dict:
@@ -38,6 +44,40 @@ def _scene(seed: int, index: int) -> dict:
   d["agent_type"][:6] = [0, 1, 2, 0, 0, 1]
   d["agent_xyz"][:6, :, 2] = rng.uniform(-2, 2, (6, 1)) + 0.01 * np.arange(91)  # z moves: step 10 matters
   d["scenario_index"] = np.int32(index)
+  return d
+
+
+def _ending_scene(index: int) -> dict:
+  """Smooth per-type motion (vehicle, pedestrian and cyclist speeds the kinematic vocabulary covers),
+  constant z, every real agent evaluated, a road-edge loop (for the metrics), invalid steps stored as
+  WOMD stores them: (0, 0, 0)."""
+  d = _scene(21, index)
+  rng = np.random.default_rng(22)
+  d["agent_type"][:6] = [0, 0, 0, 0, 1, 2]
+  speed = np.array([10.0, 8.0, 12.0, 6.0, 1.5, 5.0])
+  yaw = np.array([0.05, -0.08, 0.0, 0.1, 0.0, -0.05])
+  head = rng.uniform(-np.pi, np.pi, (6, 1)) + yaw[:, None] * np.arange(91) * 0.1
+  step = speed[:, None, None] * 0.1 * np.stack([np.cos(head), np.sin(head)], -1)
+  d["agent_xyz"][:6, :, :2] = OFFSET + rng.uniform(-30, 30, (6, 1, 2)) + np.cumsum(step, 1)
+  d["agent_xyz"][:6, :, 2] = 0.5
+  d["agent_heading"][:6] = head
+  d["agent_vel"][:6] = step / 0.1
+  d["map_pos"] += OFFSET
+  valid = d["agent_valid"]
+  for a, end in ENDS.items():
+    valid[a, end:] = False
+  valid[ENDING_GAP[0], ENDING_GAP[1]:ENDING_GAP[2]] = False
+  valid[LATE[0], :LATE[1]] = False
+  d["agent_xyz"][~valid] = 0.0
+  d["agent_heading"][~valid] = 0.0
+  d["agent_vel"][~valid] = 0.0
+  d["agent_eval"][:6] = True
+  corners = OFFSET + np.array([[-300.0, -300.0], [300.0, -300.0], [300.0, 300.0], [-300.0, 300.0], [-300.0, -300.0]])
+  E = d["edge_poly"].shape[0]
+  t = np.linspace(0.0, 4.0, E)
+  k = np.minimum(t.astype(int), 3)
+  d["edge_xyz"][:, :2] = corners[k] + (t - k)[:, None] * (corners[k + 1] - corners[k])
+  d["edge_poly"][:] = 0
   return d
 
 
@@ -51,7 +91,7 @@ def _batch(others_seed: int = 0) -> Scene:
   gap = _scene(5, 104)
   gap["agent_valid"][GAP[1], 40:53] = False
   scenes = [base, hidden1, hidden2, _scene(4 + 10 * others_seed, 103), gap]
-  scenes += [_scene(6 + i + 10 * others_seed, 105 + i) for i in range(S - 5)]
+  scenes += [_ending_scene(105)] + [_scene(7 + i + 10 * others_seed, 106 + i) for i in range(S - 6)]
   return stack_scenes([Scene.from_dict(s) for s in scenes])
 
 
@@ -185,18 +225,27 @@ def test_npz_layout_passes_submission_validation(setup):
   assert rollout_arrays(out, scenes, ids, keep)["x"].shape[0] == 3
 
 
-def test_log_replay_reproduces_tokenized_log(setup):
-  table, scenes = setup["table"], setup["scenes"]
+@pytest.fixture(scope="module")
+def replay(setup):
+  """Log replay (teacher-forced, R = 2) of the batch."""
   cfg = dataclasses.replace(setup["cfg"], teacher_forced=True, num_rollouts=2, return_logits=False)
   run = make_rollout_fn(setup["model"], cfg, compiler_options=FAST)
-  out = run(setup["params"], scenes, setup["keys"], table)
-  for s in (0, 3, 4):
+  return dict(cfg=cfg, out=run(setup["params"], setup["scenes"], setup["keys"], setup["table"]))
+
+
+def test_log_replay_reproduces_tokenized_log(setup, replay):
+  table, scenes, cfg, out = setup["table"], setup["scenes"], replay["cfg"], replay["out"]
+  for s in (0, 3, 4, ENDING):
     scene = _scene_at(scenes, s)
     tok = jax.tree.map(np.asarray, agent_tok.tokenize_scene(scene, table))
     o = _pick(out, s)
     ok = tok.valid & o.agent_valid[:, None]
     if s == 4:
-      assert not tok.valid[GAP[1], 7:11].any() and tok.valid[GAP[1], 11:].all()  # the gap re-anchors
+      assert tok.valid[GAP[1]].all()  # the gap is filled before tokenizing
+    if s == ENDING:  # tokens are invalid exactly after the end (token k ends at step 5(k+1))
+      for a, end in ENDS.items():
+        np.testing.assert_array_equal(tok.valid[a, 2:], 5 * np.arange(3, 19) < end, err_msg=str(a))
+      assert tok.valid[LATE[0], 1:].all() and not tok.valid[LATE[0], 0]  # back-extrapolated to step 5
     for r in range(2):
       np.testing.assert_array_equal(o.idx[r][ok], tok.idx[ok])
       np.testing.assert_allclose(o.pos[r][ok], tok.pos[ok], rtol=0, atol=1e-4)
@@ -211,3 +260,59 @@ def test_log_replay_reproduces_tokenized_log(setup):
     fwd = setup["forward"](setup["params"], scene, inp)
     lp = np.asarray(sampling.log_prob(fwd.logits[0, :, 1:17], jnp.asarray(tok.idx[:, 2:]), cfg))
     np.testing.assert_allclose(o.log_prob[0][ok[:, 2:]], lp[ok[:, 2:]], rtol=1e-4, atol=1e-4)
+
+
+def _ending_log():
+  """The ending scene's raw log (xy [A, 91, 2], valid [A, 91]) and its real agents."""
+  d = _ending_scene(105)
+  return d["agent_xyz"][..., :2], d["agent_valid"] & d["agent_mask"][:, None], np.flatnonzero(d["agent_mask"])
+
+
+def test_log_replay_of_ending_tracks_follows_the_log_then_holds(replay):
+  o = _pick(replay["out"], ENDING)
+  xy, valid, real = _ending_log()
+  out = np.stack([o.x, o.y], -1)  # [R, A, 80, 2], steps 11..90
+  assert o.agent_valid[real].all()
+  for a in real:
+    last = np.flatnonzero(valid[a])[-1]
+    fut_ok = valid[a, 11:]
+    err = np.linalg.norm(out[:, a] - xy[None, a, 11:], axis=-1)  # [R, 80]
+    # at every valid log step the 10 Hz output is the log within the tokenization error (V = 64) ...
+    assert err[:, fut_ok].max() < 0.6, (a, err[:, fut_ok].max())
+    # ... and once the log has ended it stays exactly where it was last seen (its output at that step)
+    seen = out[:, a, last - 11]  # every real agent is valid at step 10 and later
+    after = np.arange(11, 91) > last
+    np.testing.assert_array_equal(out[:, a, after], np.broadcast_to(seen[:, None], out[:, a, after].shape))
+    # its token-rate poses too (no re-anchoring on the stored (0, 0) of invalid steps)
+    tok_after = 5 * np.arange(3, 19) > last
+    held = o.pos[:, a, 2:][:, tok_after]
+    np.testing.assert_array_equal(held, np.broadcast_to(seen[:, None], held.shape))
+  # nothing goes near the origin, where WOMD stores invalid steps (the scene lies ~3200 m away)
+  assert np.linalg.norm(out[:, real], axis=-1).min() > 3000.0
+  assert np.linalg.norm(o.pos[:, real, 2:], axis=-1).min() > 3000.0  # decisions (history token 0 may be 0)
+  # a track ending mid-token (agent 1, last seen at step 32): the raw log at 31, 32, then held; one
+  # ending at a token end (agent 2, step 70) holds its tokenized pose there
+  np.testing.assert_allclose(out[:, 1, 31 - 11:33 - 11], np.broadcast_to(xy[1, 31:33], (2, 2, 2)), atol=1e-4)
+  assert 0.0 < np.linalg.norm(out[:, 2, 70 - 11] - xy[2, 70], axis=-1).max() < 0.6
+
+
+def test_tokenized_log_equals_the_engines_log_replay(setup, replay):
+  """`tokenized_log` (no model) gives the log-replay rollout's 10 Hz output for every rollout."""
+  from decompgail_jax.sim.rollout import tokenized_log
+  fn = jax.jit(jax.vmap(tokenized_log, in_axes=(0, None)))
+  x, y, z, h = jax.device_get(fn(setup["scenes"], setup["table"]))
+  out = replay["out"]
+  for got, name in ((x, "x"), (y, "y"), (z, "z"), (h, "heading_10hz")):
+    want = np.asarray(getattr(out, name))  # [S, R, A, 80]
+    for r in range(2):
+      np.testing.assert_allclose(got, want[:, r], rtol=0, atol=1e-5, err_msg=name)
+
+
+def test_log_replay_min_ade_is_small_on_ending_tracks(replay, setup):
+  from decompgail_jax.metrics.evaluate import evaluate_rollouts
+  from decompgail_jax.metrics.wosac import Rollouts
+  o = _pick(replay["out"], ENDING)
+  scene = jax.tree.map(np.asarray, _scene_at(setup["scenes"], ENDING))
+  res = evaluate_rollouts([scene], [Rollouts(x=o.x, y=o.y, z=o.z, heading=o.heading_10hz)], "2025")
+  # tokenization error only (it was ~1000 m when ended tracks re-anchored on (0, 0)); the log is not exact
+  assert 0.0 < res["buckets"]["min_ade"] < 0.5, res["buckets"]["min_ade"]

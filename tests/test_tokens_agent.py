@@ -107,3 +107,89 @@ def test_recovery_targets_match_teacher_forced_tokens(data, tokenize):
   assert not m[:, 0].any() and not m[:, 17].any() and m[:, 1:17].all()
   # with teacher forcing the recovery target at k is the tokenized token k+1
   np.testing.assert_array_equal(np.asarray(tgt)[:, 1:17], np.asarray(tok.idx)[:, 2:18])
+
+
+# ------------------------------------------------------------------------------------------------
+# Gap filling (smart_catk.md 2.1).
+
+GARBAGE = 7.0  # stored at invalid steps: must survive where no gap is filled
+
+
+def _gap_tracks():
+  """4 agents x 91 steps: 0 a 3-step gap (steps 20-22) across +-pi, 1 leading / trailing invalid steps
+  around a 1-step gap, 2 padding (never valid), 3 a single valid step (50)."""
+  A, T = 4, 91
+  t = np.arange(T, dtype=np.float32)
+  xy = np.stack([2.0 * t, -t], -1)[None].repeat(A, 0).astype(np.float32)
+  vel = np.stack([20.0 + t, 0.5 * t], -1)[None].repeat(A, 0).astype(np.float32)
+  heading = np.zeros((A, T), np.float32)
+  valid = np.ones((A, T), bool)
+  heading[0, 19], heading[0, 23] = 3.0, -3.0
+  valid[0, 20:23] = False
+  valid[1, :5] = valid[1, 80:] = False
+  valid[1, 40] = False
+  valid[2] = False
+  valid[3] = False
+  valid[3, 50] = True
+  xy[~valid], vel[~valid], heading[~valid] = GARBAGE, GARBAGE, GARBAGE
+  return xy, heading, vel, valid
+
+
+def test_fill_gaps_golden():
+  xy, heading, vel, valid = _gap_tracks()
+  fx, fh, fv, fvalid = jax.tree.map(np.asarray, jax.jit(ta.fill_gaps)(xy, heading, vel, valid))
+  # agent 0: steps 19 -> 23 are 4 steps apart, so weights 1/4, 2/4, 3/4 at steps 20, 21, 22
+  w = np.array([0.25, 0.5, 0.75], np.float32)
+  np.testing.assert_allclose(fx[0, 20:23], xy[0, 19] + w[:, None] * (xy[0, 23] - xy[0, 19]), atol=1e-5)
+  np.testing.assert_allclose(fx[0, 20:23], [[40.0, -20.0], [42.0, -21.0], [44.0, -22.0]], atol=1e-5)
+  np.testing.assert_allclose(fv[0, 20:23], [[40.0, 10.0], [41.0, 10.5], [42.0, 11.0]], atol=1e-5)
+  # heading 3.0 -> -3.0 along the short arc (+0.2832 rad through pi, not -6 rad through 0):
+  # 3.0708, pi (= -pi wrapped), 3.2124 - 2 pi = -3.0708
+  short = 2 * np.pi - 6.0
+  want = np.array([3.0 + short / 4, 3.0 + short / 2, 3.0 + 3 * short / 4 - 2 * np.pi])
+  np.testing.assert_allclose(np.asarray(ta.wrap_angle(jnp.asarray(fh[0, 20:23] - want))), 0.0, atol=1e-5)
+  assert np.abs(fh[0, 20:23]).min() > 3.0  # never through 0
+  assert fvalid[0].all()
+  # agent 1: the one-step gap is the mean of its neighbours; leading / trailing steps stay as stored
+  np.testing.assert_allclose(fx[1, 40], [80.0, -40.0], atol=1e-5)
+  assert fvalid[1, 5:80].all() and not fvalid[1, :5].any() and not fvalid[1, 80:].any()
+  for a in (fx, fv, fh):
+    assert (a[1, :5] == GARBAGE).all() and (a[1, 80:] == GARBAGE).all()
+  # padding and a single valid step: nothing to fill, everything unchanged
+  for got, src in ((fx, xy), (fh, heading), (fv, vel), (fvalid, valid)):
+    np.testing.assert_array_equal(got[2:], src[2:])
+  # valid steps are never changed
+  np.testing.assert_array_equal(fx[valid], xy[valid])
+  np.testing.assert_array_equal(fh[valid], heading[valid])
+
+
+def _log_scene(xy, head, vel, valid):
+  from decompgail_jax.data.scene import Scene, dummy_scene
+  n = xy.shape[0]
+  d = {k: np.array(v) for k, v in dummy_scene(np.random.default_rng(1), n, 8, num_real_agents=n).to_dict().items()}
+  d["agent_xyz"][..., :2] = np.where(valid[..., None], xy, 0.0)  # WOMD stores invalid steps as 0
+  d["agent_heading"] = np.where(valid, np.asarray(head), 0.0).astype(np.float32)
+  d["agent_vel"] = np.where(valid[..., None], vel, 0.0).astype(np.float32)
+  d["agent_valid"] = valid
+  d["agent_type"][:] = 0
+  return Scene.from_dict(d)
+
+
+def test_tokenize_scene_fills_mid_track_gaps(data):
+  xy, head, vel, table = data
+  full = np.ones((6, 91), bool)
+  gappy = full.copy()
+  gappy[2, 40:53] = False  # 13 steps: tokens 7..10 would have been invalid
+  gappy[4, 61:64] = False
+  gappy[5, :12], gappy[5, 77:] = False, False  # late start, early end: not a gap
+  tok = jax.jit(ta.tokenize_scene)
+  ref = jax.tree.map(np.asarray, tok(_log_scene(xy, head, vel, full), table))
+  got = jax.tree.map(np.asarray, tok(_log_scene(xy, head, vel, gappy), table))
+  assert ref.valid.all() and got.valid[:5].all()
+  # agent 5: first seen at 12 (back-extrapolated to 10), last at 76: tokens 2 (10->15) .. 14 (70->75)
+  np.testing.assert_array_equal(got.valid[5], (np.arange(18) >= 2) & (np.arange(18) <= 14))
+  # over the filled gaps the tokens follow the interpolated track: the log within tokenization error
+  d = np.linalg.norm(got.pos[:5] - ref.pos[:5], axis=-1)
+  assert d.max() < 0.5 and np.median(d) < 0.05, (d.max(), np.median(d))
+  np.testing.assert_array_equal(got.idx[[0, 1, 3]], ref.idx[[0, 1, 3]])  # agents without gaps: identical
+  assert (got.idx[2, :7] == ref.idx[2, :7]).all()  # before the gap: identical

@@ -19,6 +19,13 @@ def make_parser(prog: str, description: str) -> argparse.ArgumentParser:
   return p
 
 
+def preset_graphs() -> dict:
+  """The policy presets' neighbour graphs {preset: {graph: (radius, cap)}} for the statistics."""
+  from decompgail_jax.data.neighbours import preset_graphs as graphs
+  from decompgail_jax.models.presets import PRESETS
+  return graphs(PRESETS)
+
+
 def setup_logging() -> None:
   """INFO messages of the library on stderr; the chatty absl / jax / orbax loggers at WARNING."""
   import logging

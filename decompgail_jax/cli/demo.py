@@ -4,7 +4,8 @@
   bin/demo --config configs/demo.py:smoke workdir=DIR data_root=DIR/syn cache_root=DIR/cache   # test sizes
 
 1. generate the synthetic train / val / test splits (once, into data/synthetic/), preprocess them;
-2. evaluate log replay and constant velocity (JAX WOSAC 2025 metrics, 32 rollouts per scene);
+2. evaluate the baselines: log replay, the tokenized log (the log through the vocabulary: its
+   ceiling), stand-still and constant velocity (JAX WOSAC 2025 metrics, 32 rollouts per scene);
 3. BC-pretrain SMART-nano, evaluate it;
 4. fine-tune from the same BC checkpoint with DecompGAIL, PS-GAIL (all neighbours) and PS-GAIL
    (5 neighbours), N seeds each, evaluate each;
@@ -24,6 +25,8 @@ def main(argv) -> int:
   p.add_argument("--quick", action="store_true", help="a first look at small sizes (about 4 minutes on 2 CPU cores with a cold XLA cache)")
   p.add_argument("--seeds", type=int, default=None, help="fine-tune seeds (mean and std in the report)")
   p.add_argument("--config", default="configs/demo.py", help="the demo config file")
+  p.add_argument("--retrain-bc", action="store_true",
+                 help="BC-pretrain the policy here (bc_* settings) instead of starting from the shipped one (bc_init)")
   p.add_argument("overrides", nargs="*", help="config overrides key=value")
   a = p.parse_args(argv)
   from decompgail_jax.configlib import load_config
@@ -34,9 +37,12 @@ def main(argv) -> int:
   seeds = list(range(int(a.seeds if a.seeds is not None else cfg.num_seeds)))
   if not seeds:
     raise UserError("--seeds: must be >= 1")
-  if a.quick:
+  if a.quick or a.retrain_bc:
     cfg.unlock()
-    cfg.workdir = cfg.workdir + "_quick"
+    if a.quick:
+      cfg.workdir = cfg.workdir + "_quick"
+    if a.retrain_bc:
+      cfg.bc_init = ""
     cfg.lock()
   timings = {}
   t_all = time.time()
@@ -90,11 +96,26 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
         return res
     return pl.evaluate(scenes, ids, make_rollouts(), path, key=key)
 
-  baselines = {}
-  for kind, label in (("log_replay", "Log replay"), ("constant_velocity", "Constant velocity")):
-    baselines[label] = timed("evaluate", cached_eval, kind, lambda k=kind: pl.baseline_rollouts(scenes, k, int(cfg.num_rollouts)))
+  def vocab_table():
+    from decompgail_jax.tokens import agent as agent_tok
+    from decompgail_jax.train.smart_task import load_vocabulary
+    return agent_tok.vocab_table(load_vocabulary(bc_cfg.tokens))
 
-  bc_dir = timed("BC pretraining", pl.train_bc, cfg)
+  baselines = {}
+  for kind, label in pl.BASELINES:
+    # The tokenized log depends on the vocabulary and the tokenizer: part of its cache key.
+    source = None if kind != "tokenized_log" else {
+        "vocab_path": str(bc_cfg.tokens.vocab_path), "vocab_size": int(bc_cfg.tokens.vocab_size),
+        "heading_threshold": float(bc_cfg.tokens.heading_threshold)}
+    make = lambda k=kind: pl.baseline_rollouts(scenes, k, int(cfg.num_rollouts),
+                                               vocab_table() if k == "tokenized_log" else None,
+                                               float(bc_cfg.tokens.heading_threshold))
+    baselines[label] = timed("evaluate", cached_eval, kind, make, source)
+
+  if cfg.bc_init:
+    bc_dir, bc_source = pl.shipped_bc(cfg.bc_init, bc_cfg), {"bc_init": str(cfg.bc_init)}
+  else:
+    bc_dir, bc_source = timed("BC pretraining", pl.train_bc, cfg), {"bc_updates": int(cfg.bc_steps)}
 
   def policy_eval(name, params_fn, source):
     def make():
@@ -114,7 +135,7 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
     from decompgail_jax.train import checkpointing
     return checkpointing.restore_params(bc_dir, "latest")
 
-  bc_eval = policy_eval("bc", bc_params, {"bc_updates": int(cfg.bc_steps)})
+  bc_eval = policy_eval("bc", bc_params, bc_source)
 
   def fine_tune(name, spec, seed):
     wait(f"fine-tune {name}")
@@ -129,7 +150,7 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
       last_dirs.setdefault(name, wd)
       seed_logs[name].append(read_jsonl(os.path.join(wd, "metrics.jsonl")))
       runs[name].append(policy_eval(f"{pl.run_slug(name)}_seed{seed}", lambda p=params: p,
-                                    {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)}))
+                                    {**bc_source, "iterations": int(cfg.gail_iterations)}))
     logs[name] = seed_logs[name][0]  # the first seed's: the stability figure and the figures' run
 
   fig_dir = os.path.join(cfg.workdir, "figures")
@@ -140,11 +161,11 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
     k = int(cfg.figure_scenes)
     npz = timed("figures", pl.ensure_score_rollouts, last_dirs["DecompGAIL"], scenes[:k], ids[:k], int(cfg.seed),
                 os.path.join(fig_dir, "decompgail_scores.npz"),
-                {"bc_updates": int(cfg.bc_steps), "iterations": int(cfg.gail_iterations)})
+                {**bc_source, "iterations": int(cfg.gail_iterations)})
     figures.update(timed("figures", pl.render_score_figures, npz, paths["val"], fig_dir))
   timings["total"] = time.time() - t_all
   settings = {"argv": ["bin/demo"] + list(argv), "seeds": seeds, "validation scenes": len(ids),
-              "rollouts per scene": int(cfg.num_rollouts), "BC updates": int(cfg.bc_steps),
+              "rollouts per scene": int(cfg.num_rollouts), "BC": (f"shipped {cfg.bc_init}" if cfg.bc_init else f"{int(cfg.bc_steps)} updates here"),
               "fine-tune iterations": int(cfg.gail_iterations), "tracks per scene (max)": int(cfg.max_tracks)}
   out = report.write_report(os.path.join(cfg.workdir, "report.md"), baselines=baselines, bc=bc_eval, runs=runs,
                             logs=logs, seeds=seeds, figures=figures, timings=timings, settings=settings,

@@ -25,6 +25,8 @@ def main(argv) -> int:
   p.add_argument("--split", default="train", help="train, val or test (test keeps 11 steps)")
   p.add_argument("--workers", type=int, default=max(1, min(4, os.cpu_count() or 1)))
   p.add_argument("--max-tracks", type=int, default=128, help="keep at most this many tracks (nearest the SDC)")
+  p.add_argument("--tiles", type=int, default=1,
+                 help="independent worlds side by side per scenario (1-9; 3 with --max-tracks 64: WOMD's scene shape)")
   p.add_argument("--stats", action="store_true", help="compute and write dataset statistics afterwards")
   p.add_argument("--picture", default=None, help="draw the first six scenarios to this PNG")
   p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -32,7 +34,7 @@ def main(argv) -> int:
   from decompgail_jax.data.synthetic import generate, stats
 
   paths = generate.write_dataset(a.output, a.num_scenarios, a.seed, shards=a.shards, split=a.split,
-                                 workers=a.workers, progress=not a.quiet, max_tracks=a.max_tracks)
+                                 workers=a.workers, progress=not a.quiet, max_tracks=a.max_tracks, tiles=a.tiles)
   print(f"wrote {a.num_scenarios} scenarios to {len(paths)} shard(s): {paths[0]}{' ...' if len(paths) > 1 else ''}")
   if a.stats:
     st = stats.stats_for_paths(paths, progress=not a.quiet)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 
-from decompgail_jax.cli.common import make_parser, run
+from decompgail_jax.cli.common import make_parser, preset_graphs, run
 from decompgail_jax.errors import UserError
 
 SPLITS = ("training", "validation", "testing")
@@ -43,7 +43,8 @@ def main(argv) -> int:
     inp = cfg.get("inputs", {}).get(args.split, "") if "inputs" in cfg else ""
     if not inp:
       raise UserError(f"--input is missing and the config has no inputs.{args.split} folder")
-  man = pp.preprocess(inp, args.output, cfg, workers=args.workers, split=args.split, progress=not args.quiet)
+  man = pp.preprocess(inp, args.output, cfg, workers=args.workers, split=args.split, progress=not args.quiet,
+                      graphs=preset_graphs())
   print(pp.format_summary(man, args.output))
   return 0 if man["failed_shards"] == 0 else 1
 

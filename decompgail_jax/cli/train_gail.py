@@ -24,12 +24,13 @@ def main(argv: Sequence[str] | None) -> int:
   args = p.parse_args(argv)
   setup_logging()
 
+  # The config first: a bad one is one error line, before the device log (loading it starts no backend).
+  from decompgail_jax.configlib import load_config
+  config = load_config(args.config, args.overrides)
   from decompgail_jax.train import mesh as mesh_lib
   mesh_lib.maybe_initialize_distributed()
-  from decompgail_jax.configlib import load_config
   from decompgail_jax.train import gail
 
-  config = load_config(args.config, args.overrides)
   result = gail.train_and_evaluate(config, args.workdir, init=args.init)
   m = result.last_metrics
   keys = ("disc/loss", "disc/policy_score_mean", "reward/mean", "bc/loss", "eval/metametric")

@@ -23,6 +23,7 @@ import numpy as np
 
 from decompgail_jax.data import cache
 from decompgail_jax.data import map_tokens as mt
+from decompgail_jax.data import neighbours as nbr
 from decompgail_jax.data import scenario as scn
 from decompgail_jax.data import tfrecord
 from decompgail_jax.data.scene import Scene
@@ -31,6 +32,10 @@ from decompgail_jax.errors import ScenarioError, UserError
 MANIFEST = "manifest.json"
 SIDECAR_SUFFIX = ".done.json"
 _I32 = np.iinfo(np.int32)
+# Neighbour histograms (neighbours.py) count at most this many targets per graph and scene: the
+# map-map count is O(targets x M); 16 a scene are millions over a WOMD split, and keep the counting
+# well below build_scene's own time.
+NEIGHBOUR_TARGETS = 16
 
 
 # ----------------------------------------------------------------------------------------------
@@ -266,6 +271,8 @@ def _process_shard(task: dict) -> dict:
   path, out, records, offset = task["input"], task["output_path"], task["records"], task["offset"]
   ids = [""] * records
   errors, stats = [], _empty_stats()
+  graphs = task["graphs"]
+  hists: dict[str, list[int]] = {}
   skipped = 0
 
   def on_error(i, e):
@@ -284,6 +291,8 @@ def _process_shard(task: dict) -> dict:
         continue
       ids[i] = sc.scenario_id
       _add_stats(stats, s)
+      if graphs:
+        hists.update(nbr.add_histograms(hists, nbr.scene_histograms(scene, graphs, NEIGHBOUR_TARGETS)))
       yield cache.encode_scene(scene)
 
   try:
@@ -292,7 +301,7 @@ def _process_shard(task: dict) -> dict:
     return {"input": path, "output": task["output"], "done": False, "error": " ".join(str(e).split())}
   side = {"input": path, "input_size": task["input_size"], "input_mtime_ns": task["input_mtime_ns"],
           "output": task["output"], "offset": offset, "records": records, "scenarios": n, "skipped": skipped,
-          "errors": errors, "scenario_ids": ids, "stats": stats, "bytes": os.path.getsize(out),
+          "errors": errors, "scenario_ids": ids, "stats": stats, "neighbours": hists, "bytes": os.path.getsize(out),
           "fingerprint": task["fingerprint"], "done": True}
   _write_json(task["sidecar"], side)
   return side
@@ -327,14 +336,17 @@ def _remove_stale_temps(output_dir: str) -> int:
 
 
 def preprocess(input_glob: str, output_dir: str, data_cfg: ml_collections.ConfigDict, workers: int = 1,
-               split: str = "training", progress: bool = True) -> dict:
+               split: str = "training", progress: bool = True, graphs: dict | None = None) -> dict:
   """Preprocesses every TFRecord matching `input_glob` into `output_dir`; returns the manifest.
 
   One ArrayRecord shard per input shard; `workers` > 1 runs shards in a process pool. Finished
   shards (sidecar matching input size/mtime, offset and config) are skipped; stale temp files of an
   interrupted run are removed and their shards redone. Corrupt records and unusable scenarios are
   logged in the manifest's "errors" and counted in "skipped"; a shard that cannot be read at all is
-  reported (not done) and retried by the next run. The manifest also has "reused" / "elapsed_s"
+  reported (not done) and retried by the next run. With `graphs` (`neighbours.preset_graphs` of the
+  model presets) "neighbours" holds, per graph and radius, the histogram of sources within the radius over sampled targets (neighbours.py,
+  NEIGHBOUR_TARGETS per scene), so the summary says how often each preset's caps bind.
+  The manifest also has "reused" / "elapsed_s"
   keys in the returned dict only (the file on disk is deterministic).
   """
   from tqdm import tqdm
@@ -353,7 +365,7 @@ def preprocess(input_glob: str, output_dir: str, data_cfg: ml_collections.Config
     tasks.append({"input": p, "input_size": st.st_size, "input_mtime_ns": st.st_mtime_ns, "records": records,
                   "offset": offset, "output": name, "output_path": os.path.join(output_dir, name),
                   "sidecar": os.path.join(output_dir, name + SIDECAR_SUFFIX), "config": cfg_dict,
-                  "fingerprint": fp, "writer_options": str(data_cfg.get("array_record_options", cache.DEFAULT_WRITER_OPTIONS))})
+                  "fingerprint": fp, "graphs": graphs or {}, "writer_options": str(data_cfg.get("array_record_options", cache.DEFAULT_WRITER_OPTIONS))})
     offset += records
   if offset > _I32.max:
     raise UserError(f"{input_glob}: {offset} records exceed the int32 scenario_index range")
@@ -387,13 +399,14 @@ def preprocess(input_glob: str, output_dir: str, data_cfg: ml_collections.Config
   finally:
     bar.close()
 
-  ids, errors, shards, stats = [], [], [], _empty_stats()
+  ids, errors, shards, stats, hists = [], [], [], _empty_stats(), {}
   for i, t in enumerate(tasks):
     r = results[i]
     if r.get("done"):
       ids += r["scenario_ids"]
       errors += r["errors"]
       _merge_stats(stats, r["stats"])
+      hists = nbr.add_histograms(hists, r.get("neighbours", {}))  # sidecars of older runs have none
     else:
       ids += [""] * t["records"]
       errors.append(r["error"])
@@ -402,7 +415,10 @@ def preprocess(input_glob: str, output_dir: str, data_cfg: ml_collections.Config
                    "done": bool(r.get("done"))})
   manifest = {"scenarios": sum(s["scenarios"] for s in shards), "skipped": sum(s["skipped"] for s in shards),
               "failed_shards": sum(not s["done"] for s in shards), "errors": errors, "shards": shards,
-              "config": cfg_dict, "split": split, "input": input_glob, "stats": stats, "scenario_ids": ids}
+              "config": cfg_dict, "split": split, "input": input_glob, "stats": stats,
+              "neighbours": {"targets_per_scene": NEIGHBOUR_TARGETS, "histograms": hists,
+                             "presets": {k: {g: list(v) for g, v in spec.items()} for k, spec in (graphs or {}).items()}},
+              "scenario_ids": ids}
   _write_json(os.path.join(output_dir, MANIFEST), manifest)
   return dict(manifest, reused=len(tasks) - len(todo), elapsed_s=time.time() - t0)
 
@@ -433,6 +449,12 @@ def format_summary(manifest: dict, output_dir: str = "") -> str:
       f"{s['lane_points_max']} (cap {cfg['max_lane_points']}), signal lanes max {s['signal_lanes_max']} "
       f"(cap {cfg['max_signal_lanes']})",
   ]
+  nb = manifest.get("neighbours")
+  if nb and nb["histograms"]:
+    table = nbr.preset_table(nb["histograms"], {k: {g: tuple(v) for g, v in spec.items()}
+                                                for k, spec in nb["presets"].items()})
+    title = f"neighbours within radius per target (<= {nb['targets_per_scene']} sampled targets per graph and scene)"
+    lines += ["  " + line for line in nbr.format_table(table, title).splitlines()]
   if "elapsed_s" in manifest:
     lines.append(f"  time: {manifest['elapsed_s']:.1f} s")
   for e in manifest["errors"][:5]:

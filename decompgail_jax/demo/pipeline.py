@@ -2,7 +2,7 @@
 
   data      -> data/synthetic/{train,val,test}.tfrecord-*        (bin/make_synthetic)
   caches    -> data/cache/{training,validation,testing}/          (bin/preprocess)
-  baselines -> runs/demo/eval/{log_replay,constant_velocity}.json  (JAX WOSAC metrics)
+  baselines -> runs/demo/eval/{log_replay,tokenized_log,stand_still,constant_velocity}.json  (JAX WOSAC metrics)
   bc        -> runs/demo/bc/                                       (bin/train_bc, nano preset)
   fine-tune -> runs/demo/<method>/seed<k>/                         (bin/train_gail)
   eval      -> runs/demo/eval/<run>.json                           (32 rollouts per validation scene)
@@ -79,24 +79,62 @@ def load_eval_scenes(cache_dir: str, n: int):
 
 
 # -- evaluation ---------------------------------------------------------------------------------------
-def baseline_rollouts(scenes, kind: str, num_rollouts: int) -> list:
-  """Log replay / constant velocity futures as metrics `Rollouts` [R, A, 80] in the scenes' agent order."""
+# The baseline kinds of `baseline_rollouts` and their report labels, in the report's row order.
+BASELINES = (("log_replay", "Log replay"), ("tokenized_log", "Tokenized log"), ("stand_still", "Stand-still"),
+             ("constant_velocity", "Constant velocity"))
+
+
+@functools.lru_cache(maxsize=2)
+def _tokenized_log_fn(heading_threshold: float):
+  """`sim.rollout.tokenized_log` of one scene, jitted (every cached scene has the same shapes: one compile)."""
+  import jax
+  from decompgail_jax.sim import rollout as sim
+  def tokenized_log_program(scene, table):
+    return sim.tokenized_log(scene, table, heading_threshold)
+  return jax.jit(tokenized_log_program)
+
+
+def baseline_futures(scene, kind: str, table=None, heading_threshold: float = 1.5) -> np.ndarray:
+  """f32 [A, 80, 4]: (x, y, z, heading) of one baseline at steps 11..90 of a numpy scene.
+
+  log_replay: the logged future, invalid steps as stored (the metrics mask them).
+  tokenized_log: the log replayed through the vocabulary `table`, the tokens' ceiling: the log-replay
+    policy's poses, `RolloutConfig(teacher_forced=True)`, from the engine's own code
+    (`sim.rollout.tokenized_log`). Those poses depend on no params (the model only scores the log
+    tokens), so no model runs and the rollout program is not compiled again.
+  stand_still: every agent holds its current (step-10) pose.
+  constant_velocity: the current velocity and heading, continued.
+  """
   from decompgail_jax.data.scene import CURRENT_INDEX, NUM_FUTURE
+  xyz, head = np.asarray(scene.agent_xyz, np.float32), np.asarray(scene.agent_heading, np.float32)
+  cur = CURRENT_INDEX
+  now = np.concatenate([xyz[:, cur], head[:, cur, None]], -1)  # [A, 4]
+  if kind == "log_replay":
+    return np.concatenate([xyz[:, cur + 1:cur + 1 + NUM_FUTURE], head[:, cur + 1:cur + 1 + NUM_FUTURE, None]], -1)
+  if kind == "tokenized_log":
+    if table is None:
+      raise ValueError("baseline tokenized_log needs the vocabulary table")
+    import jax
+    x, y, z, h = jax.device_get(_tokenized_log_fn(float(heading_threshold))(scene, table))
+    return np.stack([x, y, z, h], -1).astype(np.float32)
+  if kind == "stand_still":
+    return np.repeat(now[:, None], NUM_FUTURE, 1)
+  if kind == "constant_velocity":
+    t = np.arange(1, NUM_FUTURE + 1, dtype=np.float32) * 0.1
+    v = np.asarray(scene.agent_vel, np.float32)[:, cur]
+    fut = np.repeat(now[:, None], NUM_FUTURE, 1)
+    fut[..., :2] += v[:, None, :2] * t[None, :, None]
+    return fut
+  raise ValueError(f"unknown baseline {kind!r} (choose from {[k for k, _ in BASELINES]})")
+
+
+def baseline_rollouts(scenes, kind: str, num_rollouts: int, table=None, heading_threshold: float = 1.5) -> list:
+  """A baseline's futures (`baseline_futures`; all deterministic, so `num_rollouts` identical copies) as
+  metrics `Rollouts` [R, A, 80] per scene, in the scenes' agent order."""
   from decompgail_jax.metrics.wosac import Rollouts
   out = []
   for s in scenes:
-    xyz, head = np.asarray(s.agent_xyz), np.asarray(s.agent_heading)
-    cur = CURRENT_INDEX
-    if kind == "log_replay":
-      fut = np.concatenate([xyz[:, cur + 1:cur + 1 + NUM_FUTURE], head[:, cur + 1:cur + 1 + NUM_FUTURE, None]], -1)
-    elif kind == "constant_velocity":
-      t = np.arange(1, NUM_FUTURE + 1, dtype=np.float32) * 0.1
-      v = np.asarray(s.agent_vel)[:, cur]
-      fut = np.stack([xyz[:, cur, None, 0] + v[:, None, 0] * t, xyz[:, cur, None, 1] + v[:, None, 1] * t,
-                      np.repeat(xyz[:, cur, None, 2], NUM_FUTURE, 1), np.repeat(head[:, cur, None], NUM_FUTURE, 1)], -1)
-    else:
-      raise ValueError(kind)
-    fut = np.repeat(fut[None].astype(np.float32), num_rollouts, 0)
+    fut = np.repeat(baseline_futures(s, kind, table, heading_threshold)[None].astype(np.float32), num_rollouts, 0)
     out.append(Rollouts(x=fut[..., 0], y=fut[..., 1], z=fut[..., 2], heading=fut[..., 3]))
   return out
 
@@ -208,6 +246,27 @@ def bc_config(cfg: ml_collections.ConfigDict):
       f"train.eval_every={int(cfg.bc_steps) if cfg.bc_eval else 0}",
       f"train.checkpoint_every={max(1, int(cfg.bc_steps) // 4)}", "train.eval_max_batches=2",
       f"train.seed={int(cfg.seed)}"] + list(cfg.bc_overrides))
+
+
+def shipped_bc(name: str, bc_cfg: ml_collections.ConfigDict) -> str:
+  """The checkpoint folder of a shipped BC policy, after checking that the demo's model, tokens and
+  data sizes are the ones it was trained with (the fine-tunes restore it into them)."""
+  from decompgail_jax.models.presets import ModelConfig
+  from decompgail_jax.train import checkpointing
+  try:
+    path = checkpointing.resolve_checkpoint(name)
+    shipped = ml_collections.ConfigDict(checkpointing.read_checkpoint_config(path))
+  except (ValueError, FileNotFoundError) as e:
+    raise UserError(f"bc_init={name!r}: {e}") from None
+  if ModelConfig.from_config(shipped.model) != ModelConfig.from_config(bc_cfg.model):
+    raise UserError(f"bc_init={name!r}: its model config differs from the demo's (model_overrides); "
+                    "use bin/demo --retrain-bc")
+  for field in ("max_agents", "max_map_tokens"):
+    if int(shipped.data[field]) != int(bc_cfg.data[field]):
+      raise UserError(f"bc_init={name!r}: trained with data.{field}={shipped.data[field]}, the demo uses "
+                      f"{bc_cfg.data[field]}; use bin/demo --retrain-bc")
+  log(f"BC: the shipped policy {name} ({path})")
+  return path
 
 
 def train_bc(cfg: ml_collections.ConfigDict) -> str:

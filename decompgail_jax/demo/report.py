@@ -79,10 +79,22 @@ def claims_paragraph(bc: dict, runs: Mapping[str, Sequence[dict]], logs: Mapping
   return "\n".join(lines) + "\n"
 
 
+# What each baseline row is; listed under the table for the rows present.
+BASELINE_NOTES = {
+    "Log replay": "the logged future itself (minADE 0: the metrics' reference).",
+    "Tokenized log": "the log replayed through the agent vocabulary (the log-replay policy, teacher-forced "
+                     "rollouts): the most a policy over these tokens can reach.",
+    "Stand-still": "every agent holds its current (step-10) pose for the 8 s.",
+    "Constant velocity": "every agent keeps its current velocity and heading.",
+}
+
+
 def write_report(path: str, *, baselines: Mapping[str, dict], bc: dict, runs: Mapping[str, Sequence[dict]],
                  logs: Mapping[str, Sequence[dict]], seeds: Sequence[int], figures: Mapping[str, str],
                  timings: Mapping[str, float], settings: Mapping[str, object],
                  seed_logs: Mapping[str, Sequence[Sequence[dict]]] | None = None) -> str:
+  """Writes the report; table rows: the baselines in their given order (bin/demo: `pipeline.BASELINES`),
+  BC, then the fine-tuned methods."""
   names, rows = [], []
   for name, ev in baselines.items():
     names.append(name)
@@ -102,6 +114,9 @@ def write_report(path: str, *, baselines: Mapping[str, dict], bc: dict, runs: Ma
           "JAX WOSAC 2025 metrics (identical to the official evaluator within 5e-7), "
           f"{settings.get('rollouts per scene', 32)} rollouts per scene.", "",
           tables.markdown_table(names, rows), ""]
+  notes = [f"- {name}: {BASELINE_NOTES[name]}" for name in baselines if name in BASELINE_NOTES]
+  if notes:
+    out += ["Baselines, in the order of the table:", ""] + notes + [""]
   if "stability" in figures:
     out += ["## Training stability (paper Figure 3 layout)", "",
             "Left: the discriminator's mean score on policy samples (scene realism S for DecompGAIL, D for PS-GAIL) "

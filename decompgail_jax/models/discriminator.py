@@ -15,11 +15,17 @@ weight. Scores are LOGITS: S = sigmoid(scene_logit), I = sigmoid(inter_logit), D
 - `PSGailDiscriminator`: own embedding -> L blocks of temporal -> map->agent -> agent<->agent
   attention (the policy decoder's layout) over the K nearest agents (K = 0: every agent within the
   radius) -> D = sigmoid(MLP(agent_t^i)).
+- disc.backbone = "policy" (PS-GAIL only): the policy's agent decoder with a binary head in place of
+  its action head, initialised from the BC checkpoint (`policy_discriminator.PolicyDiscriminator`;
+  `make_discriminator(cfg, model_cfg)`).
 
   disc = make_discriminator(DiscConfig(kind="decomposed", ...))
   params = init_params(disc, seed, map_feats, inputs)            # numpy init, no jit needed
   out = disc.apply({"params": params}, map_feats, inputs)        # DiscOutput, per scene (vmap)
   x = disc.apply(v, inputs, method="embed"); out = disc.apply(v, map_feats, inputs, x, method="score")
+
+Gradient penalties differentiate the whole discriminator w.r.t. its continuous inputs
+(`continuous_inputs`: each agent step's pose and token box), rebuilt with `with_continuous_inputs`.
 """
 from __future__ import annotations
 
@@ -36,8 +42,10 @@ from decompgail_jax.models.graph import nearest, rel_pose
 from decompgail_jax.models.layers import (FourierEmbedding, GraphAttention, MLPEmbedding, MLPLayer, emb_init,
                                           gather_standardized, numpy_init, rel_pose_table, standardize)
 from decompgail_jax.models.map_encoder import MapFeatures
+from decompgail_jax.tokens.agent import wrap_angle
 
 KINDS = ("decomposed", "ps_gail")
+BACKBONES = ("separate", "policy")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +53,9 @@ class DiscConfig:
   """Discriminator hyperparameters (hashable: a Linen attribute and a jit static).
 
   kind: "decomposed" or "ps_gail".
+  backbone: "separate" (the networks below) or "policy" (PS-GAIL only: the policy's agent decoder
+  with a binary head, `policy_discriminator.PolicyDiscriminator`; it takes its sizes from the
+  policy's ModelConfig and reads only mlp_width, a2a_radius, k_neighbours of these fields).
   hidden_dim / num_heads / head_dim / num_freq_bands / mlp_embed_width: as the policy's ModelConfig.
   mlp_width: width of the 2-layer score MLPs (paper Table 3: 128).
   num_temporal_layers, num_map_layers: L_t and L_m of the decomposed discriminator.
@@ -61,6 +72,7 @@ class DiscConfig:
   edge. They are most of the discriminator update's flops; same parameters either way.
   """
   kind: str = "decomposed"
+  backbone: str = "separate"
   hidden_dim: int = 128
   num_heads: int = 8
   head_dim: int = 16
@@ -83,6 +95,10 @@ class DiscConfig:
   def __post_init__(self):
     if self.kind not in KINDS:
       raise ValueError(f"disc.kind={self.kind!r} is not one of {KINDS}")
+    if self.backbone not in BACKBONES:
+      raise ValueError(f"disc.backbone={self.backbone!r} is not one of {BACKBONES}")
+    if self.backbone == "policy" and self.kind != "ps_gail":
+      raise ValueError(f"disc.backbone='policy' needs disc.kind='ps_gail', not {self.kind!r}")
 
   def rel_table(self, max_dist: float, steps: int = 0) -> tuple:
     """`layers.rel_pose_table` at `rel_table_points`."""
@@ -115,12 +131,71 @@ class DiscOutput:
   scene_logit f32 [A, T]: decomposed S logit, or PS-GAIL's D logit.
   inter_logit f32 [A, T, K] or None (PS-GAIL): I logit per neighbour slot of `pairs`.
   pairs: PairGraph (the interaction set, or PS-GAIL's agent-agent edges).
-  embedding f32 [A, T, H]: the node inputs (what gradient penalties differentiate against).
+  embedding f32 [A, T, H]: the learned node embeddings (`embed`'s output).
   """
   scene_logit: jnp.ndarray
   inter_logit: jnp.ndarray | None
   pairs: PairGraph
   embedding: jnp.ndarray
+
+
+# ------------------------------------------------------------------------------------------------
+# Continuous inputs (what gradient penalties differentiate).
+
+CONTINUOUS_DIM = 11  # [x, y, heading, token_box (8)]
+HEADING_COL = 2
+
+
+def continuous_inputs(inp: AgentInputs) -> jnp.ndarray:
+  """f32 [..., A, T, 11]: per agent step [pos (2), heading, token_box (8)].
+
+  These are the discriminator's continuous inputs: the per-node values a rollout changes (expert
+  and policy sequences differ only in them and in validity); every feature the discriminator
+  computes (motion, temporal / map / pair relative poses, node embedding) is a function of them.
+  agent_type, shape and valid are discrete or fixed per agent and stay closed over."""
+  f = lambda a: a.astype(jnp.float32)
+  return jnp.concatenate([f(inp.pos), f(inp.heading)[..., None], f(inp.token_box)], -1)
+
+
+def with_continuous_inputs(inp: AgentInputs, x) -> AgentInputs:
+  """`inp` with its pose and token box replaced by x [..., A, T, 11] (`continuous_inputs` layout)."""
+  return inp.replace(pos=x[..., :HEADING_COL], heading=x[..., HEADING_COL], token_box=x[..., HEADING_COL + 1:])
+
+
+def interpolate_continuous(x_real, x_fake, eps) -> jnp.ndarray:
+  """x_fake + eps (x_real - x_fake) for x [..., 11] (eps broadcastable to x[..., :1]); the heading
+  goes along the shorter arc, so interpolating across the +-pi seam stays between the two."""
+  delta = x_real - x_fake
+  delta = delta.at[..., HEADING_COL].set(wrap_angle(delta[..., HEADING_COL]))
+  return x_fake + eps * delta
+
+
+# Below this offset (m) the direction of p_s - p_d is noise (log jitter, a "stay" token): the
+# angle's derivative is capped at 1 / _MIN_OFFSET per metre instead of growing as 1 / |p_s - p_d|.
+_MIN_OFFSET = 1e-2
+
+
+@jax.custom_jvp
+def _rel_pose(src_pos, src_head, dst_pos, dst_head):
+  """`graph.rel_pose`, same values, with derivatives finite at coincident points (0 there; the
+  plain sqrt / arctan2 give NaN, e.g. a stationary agent's motion or a padded slot)."""
+  return rel_pose(src_pos, src_head, dst_pos, dst_head)
+
+
+@_rel_pose.defjvp
+def _rel_pose_jvp(primals, tangents):
+  sp, sh, dp, dh = primals
+  tsp, tsh, tdp, tdh = tangents
+  out = rel_pose(sp, sh, dp, dh)
+  d, td = sp - dp, tsp - tdp
+  r2 = d[..., 0] ** 2 + d[..., 1] ** 2
+  some = r2 > 0
+  # d|d| = d.td / |d|; angle = atan2(d_y, d_x) - theta_d, so d angle = (d x td) / |d|^2 - d theta_d.
+  t_dist = jnp.where(some, jnp.sum(d * td, -1) / jnp.sqrt(jnp.where(some, r2, 1.0)), 0.0)
+  t_ang = jnp.where(some, (d[..., 0] * td[..., 1] - d[..., 1] * td[..., 0]) / jnp.maximum(r2, _MIN_OFFSET ** 2)
+                    - tdh, 0.0)
+  t = [jnp.broadcast_to(a, out.shape[:-1]) for a in (t_dist, t_ang, tsh - tdh)]
+  return out, jnp.stack(t, -1).astype(out.dtype)
 
 
 def pair_graph(pos, heading, valid, k: int, radius: float, limit=None) -> PairGraph:
@@ -141,7 +216,7 @@ def pair_graph(pos, heading, valid, k: int, radius: float, limit=None) -> PairGr
   if limit is not None:
     mask = mask & (jnp.arange(idx.shape[-1]) < limit)
   steps = jnp.arange(T)[None, :, None]
-  rel = rel_pose(pos[idx, steps], heading[idx, steps], pos[:, :, None], heading[:, :, None])
+  rel = _rel_pose(pos[idx, steps], heading[idx, steps], pos[:, :, None], heading[:, :, None])
   return PairGraph(idx=idx, mask=mask, rel=rel)
 
 
@@ -149,7 +224,7 @@ def _motion(pos, heading, valid):
   """[A, T, 2]: |m| and the angle of m = pos_t - pos_{t-1} in the current frame; 0 without both ends."""
   prev_pos = jnp.concatenate([jnp.zeros_like(pos[:, :1]), pos[:, :-1]], 1)
   prev_valid = jnp.concatenate([jnp.zeros_like(valid[:, :1]), valid[:, :-1]], 1)
-  f = rel_pose(pos, heading, prev_pos, heading)[..., :2]
+  f = _rel_pose(pos, heading, prev_pos, heading)[..., :2]
   return jnp.where((prev_valid & valid)[..., None], f, 0.0)
 
 
@@ -160,7 +235,7 @@ def _temporal_edges(pos, heading, valid, window: int):
   src = jnp.arange(T)[:, None] - tau[None]
   src_c = jnp.clip(src, 0)
   mask = valid[:, :, None] & valid[:, src_c] & (src >= 0)[None]
-  rel = rel_pose(pos[:, src_c], heading[:, src_c], pos[:, :, None], heading[:, :, None])
+  rel = _rel_pose(pos[:, src_c], heading[:, src_c], pos[:, :, None], heading[:, :, None])
   rel = jnp.concatenate([rel, jnp.broadcast_to(-tau.astype(jnp.float32)[:, None], (A, T, window, 1))], -1)
   return jnp.arange(A)[:, None, None] * T + src_c[None], rel, mask
 
@@ -175,7 +250,7 @@ def _map_edges(map_feats: MapFeatures, pos, heading, valid, k: int, radius: floa
 
   idx, mask = jax.lax.map(one, (pos.transpose(1, 0, 2), valid.T))
   idx, mask = idx.transpose(1, 0, 2), mask.transpose(1, 0, 2)
-  rel = rel_pose(mpos[idx], mtheta[idx], pos[:, :, None], heading[:, :, None])
+  rel = _rel_pose(mpos[idx], mtheta[idx], pos[:, :, None], heading[:, :, None])
   return idx, rel, mask
 
 
@@ -225,7 +300,7 @@ class DecomposedDiscriminator(nn.Module):
     return self.node(inp)
 
   def score(self, map_feats: MapFeatures, inp: AgentInputs, x, limit=None) -> DiscOutput:
-    """Scores given node inputs x [A, T, H] (from `embed`, or perturbed for gradient penalties);
+    """Scores given node inputs x [A, T, H] (from `embed`);
     limit: a runtime cap on the neighbour count (`pair_graph`)."""
     c = self.cfg
     A, T = inp.valid.shape
@@ -297,7 +372,13 @@ class PSGailDiscriminator(nn.Module):
     return self.score(map_feats, inp, self.embed(inp), limit)
 
 
-def make_discriminator(cfg: DiscConfig) -> nn.Module:
+def make_discriminator(cfg: DiscConfig, model=None) -> nn.Module:
+  """The discriminator of `cfg`; model: the policy's ModelConfig (needed by backbone "policy")."""
+  if cfg.backbone == "policy":
+    from decompgail_jax.models.policy_discriminator import PolicyDiscriminator  # it imports this module
+    if model is None:
+      raise ValueError("disc.backbone='policy' needs the policy's ModelConfig (make_discriminator(cfg, model))")
+    return PolicyDiscriminator(cfg, model)
   return DecomposedDiscriminator(cfg) if cfg.kind == "decomposed" else PSGailDiscriminator(cfg)
 
 

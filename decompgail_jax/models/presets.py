@@ -15,9 +15,11 @@ from decompgail_jax.models.layers import rel_pose_table
 PRESETS = {
     # name: (hidden, heads, head_dim, map layers, agent blocks, pl2pl, pl2a, a2a radius (m), window tokens,
     #        K map-map, K map->agent, K agent-agent)
-    "nano": (64, 4, 8, 2, 4, 10.0, 20.0, 20.0, 4, 16, 32, 16),
-    "mini": (128, 4, 8, 2, 4, 10.0, 30.0, 60.0, 6, 32, 64, 32),
-    "tiny": (128, 8, 16, 3, 6, 10.0, 30.0, 60.0, 6, 32, 64, 32),
+    "nano": (64, 4, 8, 2, 4, 10.0, 20.0, 20.0, 4, 48, 128, 16),
+    # mini / tiny K: caps bind for < 1 % of targets on WOMD-shaped scenes (synthetic, tiles=3: ~2200 map
+    # pieces, 64 sim agents; neighbours.py): map-map max 57, map->agent p99 231 (256: 0.4 %), a2a p99 39-46.
+    "mini": (128, 4, 8, 2, 4, 10.0, 30.0, 60.0, 6, 64, 256, 48),
+    "tiny": (128, 8, 16, 3, 6, 10.0, 30.0, 60.0, 6, 64, 256, 48),
 }
 
 

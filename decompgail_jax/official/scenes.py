@@ -5,7 +5,8 @@ counter-clockwise road-edge loop (road on the left of the edge, as WOMD winds th
 lanes with a signalised stop point, a few vehicles moving smoothly, a pedestrian, an object that
 appears after the current step (not a sim agent) and a parked car with missing history.
 
-The rollout helpers return the project's rollout layout (a dict of numpy arrays, the `.npz` format):
+The rollout helpers (log_replay, constant_velocity, stand_still, noisy, adversarial) return the
+project's rollout layout (a dict of numpy arrays, the `.npz` format):
   x, y, z, heading: float32 [S, R, A, 80]; object_id: int64 [S, A] (padded with -1); scenario_id: str [S].
 Only numpy and the WOMD protos are used (no JAX, no TensorFlow).
 """
@@ -172,6 +173,16 @@ def constant_velocity(scenarios: Sequence[Scenario], num_rollouts: int = 32) -> 
     fut = np.stack([tr.x[idx, cur, None] + tr.vx[idx, cur, None] * t, tr.y[idx, cur, None] + tr.vy[idx, cur, None] * t,
                     np.repeat(tr.z[idx, cur, None], FUTURE, 1), np.repeat(tr.heading[idx, cur, None], FUTURE, 1)], -1)
     per.append(np.repeat(fut[None], num_rollouts, 0))
+  return _stack(scenarios, per)
+
+
+def stand_still(scenarios: Sequence[Scenario], num_rollouts: int = 32) -> dict[str, np.ndarray]:
+  """Every rollout holds the current (step-10) pose for all 80 steps (identical rollouts)."""
+  per = []
+  for sc in scenarios:
+    idx, cur, tr = sim_agent_index(sc), sc.current_time_index, sc.tracks
+    now = np.stack([tr.x[idx, cur], tr.y[idx, cur], tr.z[idx, cur], tr.heading[idx, cur]], -1)  # [N, 4]
+    per.append(np.broadcast_to(now[None, :, None], (num_rollouts, len(idx), FUTURE, 4)))
   return _stack(scenarios, per)
 
 

@@ -14,11 +14,19 @@ tokens) for the next logits. z is held at the current step's logged z.
 Agents: the simulated ones are the real agents valid at the current step (10). Others are invisible
 to the model (valid False at every token), never move (poses hold their step-10 log pose, zeros for
 padding) and get token 0, log-prob 0, value 0. A simulated agent whose history token 1 is invalid
-(a gap at step 5) starts from its raw step-10 pose.
+starts from its raw step-10 pose (after gap filling and back-extrapolation this no longer happens).
 
-Log replay (`cfg.teacher_forced`): the decisions are the tokenized log's tokens; where a log token
-is invalid the agent re-anchors on the raw log pose exactly like the tokenizer and is invalid for
-the model at that token, so token indices and token-rate poses reproduce `tokenize_scene`.
+Log replay (`cfg.teacher_forced`, `log_replay`): the decisions are the tokenized log's tokens. The
+tokenizer fills gaps inside a track (`agent_tok.fill_gaps`) and extrapolates late starts back to
+step 5, so a simulated agent's log token is invalid only once its track has ended (the agent left
+or is no longer observed). There it is invalid for the model and follows the log itself: its
+10 Hz poses are the raw log where valid (`scene.agent_xyz`, steps 11..90), else it holds its last
+pose; a token end re-anchors on the raw log pose (as the tokenizer does) only where that pose is
+valid, else holds. So an agent whose log ends stays where it was last seen and never jumps to
+WOMD's stored (0, 0) of invalid steps; the WOSAC metrics mask the steps where the log is invalid,
+so holding only keeps it from driving into others. Where log tokens are valid, token indices and
+token-rate poses reproduce `tokenize_scene`. These poses depend on no params: `tokenized_log` gives
+them (the "tokenized log" baseline, the vocabulary's ceiling) without a model.
 
 Keys: scene s uses keys[s] (or fold_in(key, s) for a scalar key), rollout r fold_in(scene key, r),
 decision t fold_in(rollout key, t), agent a fold_in(decision key, a): a scene's rollouts depend
@@ -74,6 +82,112 @@ class RolloutOutput:
   logits: jnp.ndarray | None = None
 
 
+@flax.struct.dataclass
+class LogReplay:
+  """The log-replay decisions of one scene (no S or R axis): A agents, 16 decisions (tokens 2..17).
+
+  idx: i32 [A, 16]              the tokenized log's tokens (0 where not `valid`).
+  valid: bool [A, 16]           simulated agent and valid log token (what the model is fed).
+  pos: f32 [A, 16, 2], heading: f32 [A, 16]        token-rate end poses (steps 15, 20, ..., 90).
+  sub_pos: f32 [A, 16, 5, 2], sub_heading: f32 [A, 16, 5]   10 Hz poses of steps 5k+1..5k+5.
+  """
+  idx: jnp.ndarray
+  valid: jnp.ndarray
+  pos: jnp.ndarray
+  heading: jnp.ndarray
+  sub_pos: jnp.ndarray
+  sub_heading: jnp.ndarray
+
+
+def simulated_agents(scene: Scene):
+  """bool [A]: the agents a rollout simulates (real and valid at the current step)."""
+  return scene.agent_mask & scene.agent_valid[:, CURRENT_INDEX]
+
+
+def start_pose(scene: Scene, tokens: agent_tok.AgentTokens, sim):
+  """(pos f32 [A, 2], heading f32 [A]) at step 10: the tokenized pose, else (token 1 invalid) the raw
+  one for simulated agents and the logged one for the others (they never move)."""
+  log_xy = scene.agent_xyz[:, CURRENT_INDEX, :2].astype(jnp.float32)
+  log_head = scene.agent_heading[:, CURRENT_INDEX].astype(jnp.float32)
+  pos0 = jnp.where(tokens.valid[:, 1:2], tokens.pos[:, 1], jnp.where(sim[:, None], tokens.gt_pos_raw[:, 1], log_xy))
+  head0 = jnp.where(tokens.valid[:, 1], tokens.heading[:, 1], jnp.where(sim, tokens.gt_head_raw[:, 1], log_head))
+  return pos0, head0
+
+
+def held_z(scene: Scene):
+  """f32 [A]: the z every 10 Hz output holds (the current step's logged z; 0 for padding)."""
+  return jnp.where(scene.agent_mask, scene.agent_xyz[:, CURRENT_INDEX, 2], 0.0).astype(jnp.float32)
+
+
+def _hold_invalid(xy, head, valid, p0, h0):
+  """The 10 Hz log where valid, else the last pose (forward fill from (p0, h0)).
+
+  xy [A, 5, 2], head [A, 5], valid [A, 5], p0 [A, 2], h0 [A]. Returns (xy [A, 5, 2], head [A, 5]).
+  """
+  ps, hs = [], []
+  p, h = p0, h0
+  for j in range(xy.shape[1]):  # 5 sub-steps: a static loop
+    p = jnp.where(valid[:, j, None], xy[:, j], p)
+    h = jnp.where(valid[:, j], head[:, j], h)
+    ps.append(p)
+    hs.append(h)
+  return jnp.stack(ps, 1), jnp.stack(hs, 1)
+
+
+def log_replay(table: agent_tok.VocabTable, scene: Scene, tokens: agent_tok.AgentTokens, sim, pos0, head0) -> LogReplay:
+  """The 16 log-replay decisions of one scene from the start pose (pos0 [A, 2], head0 [A]); sim bool [A].
+
+  A valid log token is placed at the current pose (the tokenizer's chain). An invalid one (the
+  track has ended) follows the raw 10 Hz log where valid, else holds the last pose, and its end
+  re-anchors on the raw token-rate pose only where that is valid (module docstring). Agents not
+  simulated hold their pose. Pure; depends on no params.
+  """
+  A = sim.shape[0]
+  h = NUM_HISTORY_TOKENS
+  atype = tokens.agent_type
+  fut = slice(CURRENT_INDEX + 1, CURRENT_INDEX + 1 + NUM_FUTURE)
+  raw_p = scene.agent_xyz[:, fut, :2].astype(jnp.float32).reshape(A, NUM_DECISIONS, SHIFT, 2)
+  raw_h = agent_tok.wrap_angle(scene.agent_heading[:, fut].astype(jnp.float32)).reshape(A, NUM_DECISIONS, SHIFT)
+  raw_v = (scene.agent_valid[:, fut] & scene.agent_mask[:, None]).reshape(A, NUM_DECISIONS, SHIFT)
+  per_t = lambda a: jnp.moveaxis(a[:, h:], 1, 0)  # [A, 18, ...] -> [16, A, ...]
+  xs = (per_t(tokens.idx), per_t(tokens.valid), per_t(tokens.gt_pos_raw), per_t(tokens.gt_head_raw),
+        per_t(tokens.gt_valid_raw), jnp.moveaxis(raw_p, 1, 0), jnp.moveaxis(raw_h, 1, 0), jnp.moveaxis(raw_v, 1, 0))
+
+  def body(carry, x):
+    p, hd = carry
+    idx, tok_ok, gp, gh, gv, rp, rh, rv = x
+    ok = sim & tok_ok
+    idx = jnp.where(ok, idx, 0)
+    p6, h6 = agent_tok.token_poses(table, atype, idx, p, hd)  # [A, 6, 2], [A, 6]
+    fill_p, fill_h = _hold_invalid(rp, rh, rv, p, hd)
+    anchor = sim & ~ok
+    sub_p = jnp.where(ok[:, None, None], p6[:, 1:], jnp.where(anchor[:, None, None], fill_p, p[:, None]))
+    sub_h = jnp.where(ok[:, None], h6[:, 1:], jnp.where(anchor[:, None], fill_h, hd[:, None]))
+    # The token end: the tokenizer's re-anchor where the raw pose is valid, else the last 10 Hz pose.
+    end_p = jnp.where((anchor & gv)[:, None], gp, sub_p[:, -1])
+    end_h = jnp.where(anchor & gv, gh, sub_h[:, -1])
+    return (end_p, end_h), LogReplay(idx=idx, valid=ok, pos=end_p, heading=end_h, sub_pos=sub_p, sub_heading=sub_h)
+
+  _, ys = jax.lax.scan(body, (pos0, head0), xs)
+  return jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), ys)
+
+
+def tokenized_log(scene: Scene, table: agent_tok.VocabTable, heading_threshold: float = 1.5):
+  """The "tokenized log" baseline of one scene: the log-replay rollout's 10 Hz output, no model needed.
+
+  Equal to `rollout(..., RolloutConfig(teacher_forced=True))`'s x, y, z, heading_10hz for every
+  rollout (those poses depend on no params). Returns (x, y, z, heading) f32 [A, 80] (steps 11..90).
+  """
+  tokens = agent_tok.tokenize_scene(scene, table, heading_threshold)
+  sim = simulated_agents(scene)
+  pos0, head0 = start_pose(scene, tokens, sim)
+  lr = log_replay(table, scene, tokens, sim, pos0, head0)
+  A = sim.shape[0]
+  p = lr.sub_pos.reshape(A, NUM_FUTURE, 2)
+  z = jnp.broadcast_to(held_z(scene)[:, None], (A, NUM_FUTURE))
+  return p[..., 0], p[..., 1], z, lr.sub_heading.reshape(A, NUM_FUTURE)
+
+
 def _rollout_scene(params, model: SmartPolicy, table: agent_tok.VocabTable, scene: Scene, key, cfg: RolloutConfig):
   """One scene (no batch axis) -> RolloutOutput fields without the S axis."""
   variables = {"params": params}
@@ -81,7 +195,7 @@ def _rollout_scene(params, model: SmartPolicy, table: agent_tok.VocabTable, scen
   mf = model.apply(variables, map_tok.map_tokens(scene), method=SmartPolicy.encode_map)
   atype = tokens.agent_type
   A = atype.shape[0]
-  sim = scene.agent_mask & scene.agent_valid[:, CURRENT_INDEX]
+  sim = simulated_agents(scene)
 
   # History (tokens 0-1), shared by every rollout.
   h = NUM_HISTORY_TOKENS
@@ -90,41 +204,26 @@ def _rollout_scene(params, model: SmartPolicy, table: agent_tok.VocabTable, scen
                       valid=hist_valid, idx=tokens.idx[:, :h])
   hist_out = model.apply(variables, mf, hist, method=SmartPolicy.forward)
   cache0 = cache_from_output(model.cfg, hist_out, hist)
-  # The start pose: the tokenized step-10 pose, or the raw one where token 1 is invalid.
-  log_xy, log_head = scene.agent_xyz[:, CURRENT_INDEX, :2].astype(jnp.float32), scene.agent_heading[:, CURRENT_INDEX]
-  pos0 = jnp.where(tokens.valid[:, 1:2], tokens.pos[:, 1], jnp.where(sim[:, None], tokens.gt_pos_raw[:, 1], log_xy))
-  head0 = jnp.where(tokens.valid[:, 1], tokens.heading[:, 1],
-                    jnp.where(sim, tokens.gt_head_raw[:, 1], log_head.astype(jnp.float32)))
+  pos0, head0 = start_pose(scene, tokens, sim)
+  # Log replay: every decision and pose is known up front (the model only scores them).
+  replay = log_replay(table, scene, tokens, sim, pos0, head0) if cfg.teacher_forced else None
 
   def decide(rkey, t, logits, pos, head):
     """Decision t (token t+2) from `logits` [A, V] at pose (pos, head): the chosen token and its poses."""
-    k = t + h
     if cfg.teacher_forced:
-      log_ok = jax.lax.dynamic_index_in_dim(tokens.valid, k, 1, keepdims=False)
-      idx = jax.lax.dynamic_index_in_dim(tokens.idx, k, 1, keepdims=False)
+      at = lambda a: jax.lax.dynamic_index_in_dim(a, t, 1, keepdims=False)
+      idx, ok = at(replay.idx), at(replay.valid)
       lp = sampling.log_prob(logits, idx, cfg)
-      ok = sim & log_ok
-    else:
-      idx, lp = sampling.sample(logits, jax.random.fold_in(rkey, t), cfg)
-      ok = sim
+      return (idx, ok, jnp.where(ok, lp, 0.0), at(replay.pos), at(replay.heading), at(replay.sub_pos),
+              at(replay.sub_heading))
+    idx, lp = sampling.sample(logits, jax.random.fold_in(rkey, t), cfg)
+    ok = sim
     idx = jnp.where(ok, idx, 0)
     p6, h6 = agent_tok.token_poses(table, atype, idx, pos, head)  # [A, 6, 2], [A, 6]
-    new_p, new_h = p6[:, -1], h6[:, -1]
-    if cfg.teacher_forced:  # re-anchor on the raw log where the log token is invalid (the tokenizer's chain)
-      raw_p = jax.lax.dynamic_index_in_dim(tokens.gt_pos_raw, k, 1, keepdims=False)
-      raw_h = jax.lax.dynamic_index_in_dim(tokens.gt_head_raw, k, 1, keepdims=False)
-      anchor = sim & ~ok
-      new_p = jnp.where(anchor[:, None], raw_p, new_p)
-      new_h = jnp.where(anchor, raw_h, new_h)
-      p6 = jnp.where(anchor[:, None, None], new_p[:, None], p6)
-      h6 = jnp.where(anchor[:, None], new_h[:, None], h6)
-      moves = sim
-    else:
-      moves = ok
-    new_p = jnp.where(moves[:, None], new_p, pos)
-    new_h = jnp.where(moves, new_h, head)
-    sub_p = jnp.where(moves[:, None, None], p6[:, 1:], pos[:, None])
-    sub_h = jnp.where(moves[:, None], h6[:, 1:], head[:, None])
+    new_p = jnp.where(ok[:, None], p6[:, -1], pos)
+    new_h = jnp.where(ok, h6[:, -1], head)
+    sub_p = jnp.where(ok[:, None, None], p6[:, 1:], pos[:, None])
+    sub_h = jnp.where(ok[:, None], h6[:, 1:], head[:, None])
     return idx, ok, jnp.where(ok, lp, 0.0), new_p, new_h, sub_p, sub_h
 
   def one_rollout(rkey):
@@ -155,7 +254,7 @@ def _rollout_scene(params, model: SmartPolicy, table: agent_tok.VocabTable, scen
   R = cfg.num_rollouts
   rep = lambda a: jnp.broadcast_to(a[None], (R,) + a.shape)
   sub_p = sub_p.reshape(R, A, NUM_FUTURE, 2)
-  z = jnp.where(scene.agent_mask, scene.agent_xyz[:, CURRENT_INDEX, 2], 0.0).astype(jnp.float32)
+  z = held_z(scene)
   hist_pos = jnp.concatenate([tokens.pos[:, :1], pos0[:, None]], 1)
   hist_head = jnp.concatenate([tokens.heading[:, :1], head0[:, None]], 1)
   return RolloutOutput(

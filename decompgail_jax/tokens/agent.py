@@ -256,11 +256,37 @@ def clean_heading_batch(heading, valid, threshold: float = 1.5):
   return jax.vmap(lambda h, v: clean_heading(h, v, threshold))(heading, valid)
 
 
+def fill_gaps(xy, heading, vel, valid):
+  """Linear interpolation over the invalid steps inside each track (smart_catk.md 2.1).
+
+  xy [A, T, 2], heading [A, T], vel [A, T, 2], valid [A, T]. Between an agent's first and last valid
+  step every gap is filled (heading along the shorter arc) and becomes valid; steps before the first
+  or after the last valid one are untouched. So expert sequences have no mid-track holes, which
+  rollouts never show. Returns (xy, heading, vel, valid).
+  """
+  T = valid.shape[-1]
+  t = jnp.arange(T)
+  prev = jax.lax.cummax(jnp.where(valid, t, -1), axis=valid.ndim - 1)
+  nxt = jax.lax.cummin(jnp.where(valid, t, T), axis=valid.ndim - 1, reverse=True)
+  inside = ~valid & (prev >= 0) & (nxt < T)
+  pi, ni = jnp.clip(prev, 0, T - 1), jnp.clip(nxt, 0, T - 1)
+  w = jnp.where(inside, (t - pi) / jnp.maximum(ni - pi, 1), 0.0).astype(jnp.float32)
+  take = lambda a, i: jnp.take_along_axis(a, i.reshape(i.shape + (1,) * (a.ndim - i.ndim)), axis=1)
+  lerp = lambda a: take(a, pi) + w.reshape(w.shape + (1,) * (a.ndim - w.ndim)) * (take(a, ni) - take(a, pi))
+  fill = lambda a, b: jnp.where(inside.reshape(inside.shape + (1,) * (a.ndim - inside.ndim)), b, a)
+  h0, h1 = take(heading, pi), take(heading, ni)
+  return (fill(xy, lerp(xy)), fill(heading, wrap_angle(h0 + w * wrap_angle(h1 - h0))), fill(vel, lerp(vel)),
+          valid | inside)
+
+
 def tokenize_scene(scene, table: VocabTable, heading_threshold: float = 1.5) -> AgentTokens:
-  """`tokenize_agents` on a `Scene` (unbatched; vmap over scenes). Padding agents get no valid token."""
+  """`tokenize_agents` on a `Scene` (unbatched; vmap over scenes) after `fill_gaps`. Padding agents
+  get no valid token."""
   valid = scene.agent_valid & scene.agent_mask[:, None]
-  return tokenize_agents(scene.agent_xyz[..., :2], scene.agent_heading, valid, scene.agent_vel,
-                         jnp.clip(scene.agent_type, 0, 2), table, heading_threshold)
+  xy, heading, vel, valid = fill_gaps(scene.agent_xyz[..., :2].astype(jnp.float32),
+                                      scene.agent_heading.astype(jnp.float32),
+                                      scene.agent_vel.astype(jnp.float32), valid)
+  return tokenize_agents(xy, heading, valid, vel, jnp.clip(scene.agent_type, 0, 2), table, heading_threshold)
 
 
 def recovery_targets(table: VocabTable, agent_type, pos, heading, valid, gt_pos_raw, gt_head_raw, gt_valid_raw,

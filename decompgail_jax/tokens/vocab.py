@@ -92,7 +92,10 @@ def save_vocab(vocab: Vocab, path: str) -> None:
 
 
 def load_vocab(path: str) -> Vocab:
-  """Reads a vocabulary `.npz`; a wrong version, shape or hash is a one-line `UserError`."""
+  """Reads a vocabulary `.npz` (`package:<file>` names a packaged one); a wrong version, shape or hash
+  is a one-line `UserError`."""
+  from decompgail_jax.pretrained import resolve_file
+  path = resolve_file(path)
   if not os.path.isfile(path):
     raise FileNotFoundError(f"{path}: vocabulary file not found")
   try:

@@ -18,6 +18,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as ocm
 
+from decompgail_jax import pretrained
 from decompgail_jax.errors import UserError
 
 CHECKPOINT_SUBDIR = "checkpoints"
@@ -205,9 +206,25 @@ def restore_latest(workdir: str | os.PathLike, abstract_state: Any, vocab_hash: 
     ckpt.close()
 
 
+def resolve_checkpoint(checkpoint_dir: str | os.PathLike) -> str:
+  """A checkpoint folder, or a shipped policy's folder for its name (`decompgail_jax.pretrained`)."""
+  return pretrained.resolve(checkpoint_dir)
+
+
+def list_steps(checkpoint_dir: str | os.PathLike) -> tuple[list[int], int | None]:
+  """(kept steps in order, the best step or None) of a workdir / checkpoints dir / shipped name."""
+  workdir, _ = _resolve(checkpoint_dir, "latest")
+  ckpt = Checkpointer(workdir, keep_best=0, read_only=True)
+  try:
+    return ckpt.all_steps(), ckpt.best_step()
+  finally:
+    ckpt.close()
+
+
 def _resolve(checkpoint_dir: str | os.PathLike, step: int | str | None) -> tuple[str, int]:
-  """(`workdir` holding `checkpoints/`, step) from a workdir, a checkpoints dir or a step dir."""
-  path = os.path.abspath(os.fspath(checkpoint_dir))
+  """(`workdir` holding `checkpoints/`, step) from a workdir, a checkpoints dir, a step dir or a
+  shipped policy's name."""
+  path = os.path.abspath(resolve_checkpoint(checkpoint_dir))
   if not os.path.isdir(path):
     raise FileNotFoundError(f"{path}: checkpoint directory not found")
   if os.path.basename(path).isdigit() and os.path.isdir(os.path.join(path, "state")):

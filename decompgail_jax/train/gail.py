@@ -171,7 +171,7 @@ def disc_update(disc_params, disc_opt_state, data: gb.SceneData, key, *, spec: G
   Returns (disc_params, disc_opt_state, advantages, returns [S, R, A, D], metrics, scored):
   scored = {"reward": the agent reward r [S, R, A, D], "policy": the rollouts' `gb.Scores`}, both
   from the discriminator before its update (what the figures colour agents by)."""
-  disc = disc_lib.make_discriminator(spec.disc)
+  disc = disc_lib.make_discriminator(spec.disc, spec.model)
   lc = spec.loss
   (d_loss, d_aux), d_grads = jax.value_and_grad(gb.disc_loss, has_aux=True)(disc_params, disc, data, lc, key,
                                                                             limit)
@@ -254,7 +254,9 @@ def stage_specs(spec: GailSpec) -> tuple[GailSpec, GailSpec, GailSpec]:
   loss_disc = dataclasses.replace(canon_loss, **{f: getattr(spec.loss, f) for f in _DISC_ONLY})
   c = dataclasses.replace(spec, disc=canon_disc, loss=canon_loss, policy_optim=canon_opt, disc_optim=canon_opt)
   disc = dataclasses.replace(spec.disc, k_neighbours=0) if spec.disc.runtime_k else spec.disc
-  d = dataclasses.replace(spec, model=ModelConfig(), rollout=RolloutConfig(), disc=disc, loss=loss_disc,
+  # a policy-backbone discriminator is built from config.model: the stage reads it then
+  d_model = spec.model if spec.disc.backbone == "policy" else ModelConfig()
+  d = dataclasses.replace(spec, model=d_model, rollout=RolloutConfig(), disc=disc, loss=loss_disc,
                           policy_optim=canon_opt, heading_threshold=canon_heading)
   p = dataclasses.replace(spec, disc=canon_disc, loss=loss_policy, disc_optim=canon_opt,
                           heading_threshold=canon_heading)
@@ -463,9 +465,11 @@ def _check_finite(m: dict, it: int, ckpt: checkpointing.Checkpointer) -> None:
 
 
 def initial_state(config, spec: GailSpec, init: str | None, table, vocab_hash: str, mesh) -> tuple[GailState, Any]:
-  """(state from the BC checkpoint `init` + a fresh discriminator, abstract state) on the mesh."""
+  """(state from the BC checkpoint `init` + a fresh discriminator, abstract state) on the mesh.
+
+  With disc.backbone "policy" the discriminator's backbone starts as the BC policy's agent decoder."""
   model = SmartPolicy(spec.model)
-  disc = disc_lib.make_discriminator(spec.disc)
+  disc = disc_lib.make_discriminator(spec.disc, spec.model)
   mt, mf, inp = template_inputs(config, table, spec.model.hidden_dim)
   p_shapes = param_shapes(model, mt, inp)
   d_shapes = disc_lib.param_shapes(disc, mf, inp)
@@ -478,6 +482,9 @@ def initial_state(config, spec: GailSpec, init: str | None, table, vocab_hash: s
   pparams = checkpointing.restore_params(init, config.gail.init_step, vocab_hash=vocab_hash)
   _check_like(pparams, p_shapes, f"{init}")
   dparams = disc_lib.init_params(disc, int(config.gail.seed), mf, inp)
+  if spec.disc.backbone == "policy":  # PS-GAIL as the paper builds it: the BC policy's decoder + a new head
+    from decompgail_jax.models.policy_discriminator import init_from_policy
+    dparams = init_from_policy(dparams, pparams)  # shapes agree: _check_like passed
   pparams, dparams = jax.device_put((pparams, dparams), rep)
   state = jax.jit(lambda p, d, k: init_state(p, d, spec, k), out_shardings=rep)(pparams, dparams, key)
   return state, abstract
@@ -607,7 +614,8 @@ def load_run(workdir: str, step: int | None = None, mesh: jax.sharding.Mesh | No
     state = ckpt.restore(step, abstract, vocab_hash=vocab.content_hash)
   finally:
     ckpt.close()
-  return GailRun(config=config, spec=spec, model=SmartPolicy(spec.model), disc=disc_lib.make_discriminator(spec.disc),
+  return GailRun(config=config, spec=spec, model=SmartPolicy(spec.model),
+                 disc=disc_lib.make_discriminator(spec.disc, spec.model),
                  table=jax.device_put(table, mesh_lib.replicated(mesh)), policy_params=state.policy_params,
                  disc_params=state.disc_params, step=step, state=state, mesh=mesh)
 

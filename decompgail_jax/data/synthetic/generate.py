@@ -5,6 +5,7 @@ files are byte-identical for the same arguments whatever the number of worker pr
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import multiprocessing
@@ -88,7 +89,11 @@ def simulate_world(seed: int, index: int, split: str = "train", family: str | No
   """
   if split not in _SPLIT_CODE:
     raise UserError(f"--split: unknown split {split!r} (expected one of {', '.join(SPLITS)})")
-  rng = scenario_rng(seed, split, index)
+  return _simulate(scenario_rng(seed, split, index), family, f"{split}/{index}")
+
+
+def _simulate(rng: np.random.Generator, family: str | None, where: str):
+  """(rng, network, plan, Trajectories, SDC index) of one world drawn from `rng` (see simulate_world)."""
   for _ in range(10):
     net = roads.build_network(rng, family)
     plan = sig.make_plan(net.lanes.group[net.controlled], net.lanes.arrow[net.controlled], rng) \
@@ -97,21 +102,29 @@ def simulate_world(seed: int, index: int, split: str = "train", family: str | No
     sdc = _choose_sdc(tr, rng)
     if sdc is not None:
       return rng, net, plan, tr, sdc
-  raise RuntimeError(f"scenario {split}/{index}: no vehicle valid at every step")  # pragma: no cover
+  raise RuntimeError(f"scenario {where}: no vehicle valid at every step")  # pragma: no cover
 
 
 def generate_scenario(seed: int, index: int, split: str = "train", family: str | None = None,
-                      max_tracks: int = behaviour.MAX_TRACKS) -> bytes:
+                      max_tracks: int = behaviour.MAX_TRACKS, tiles: int = 1) -> bytes:
   """Serialised `scenario_pb2.Scenario` bytes of one synthetic scenario (of a random family unless given).
 
   At most `max_tracks` tracks are kept (WOMD's 128 by default), those valid at the current step and
   nearest to the SDC first, as WOMD selects them; a smaller cap gives lighter scenes (the demo's).
+  tiles > 1 lays that many independent worlds side by side on a grid (`_tile_worlds`): one world
+  is one road family (~500-900 map pieces), a WOMD scene covers several (~2100 pieces, 50 sim
+  agents), so tiles=4 gives scenes of WOMD's shape. tiles=1 (the default) is the single world.
   """
+  if not 1 <= tiles <= len(_TILE_CELLS):
+    raise UserError(f"--tiles: must be in [1, {len(_TILE_CELLS)}], got {tiles}")
   rng, net, plan, tr, sdc = simulate_world(seed, index, split, family)
   valid = tr.valid.copy()
   keep = np.zeros(len(valid), bool)
   keep[sdc] = True
   _occlude(valid, keep, rng)
+  extra = _tile_worlds(seed, split, index, tiles, family, net)
+  for t in extra:
+    tr, valid = _concat_tracks(tr, valid, t)
   # Tracks seen at least once, at most max_tracks, nearest to the SDC first when there are too many.
   if not 1 <= max_tracks <= behaviour.MAX_TRACKS:
     raise UserError(f"--max-tracks: must be in [1, {behaviour.MAX_TRACKS}], got {max_tracks}")
@@ -157,17 +170,12 @@ def generate_scenario(seed: int, index: int, split: str = "train", family: str |
   ttp = [(int(inv[a]), d) for a, d in ttp]
   ooi = [int(ids[inv[a]]) for a in ooi]
 
-  feats, lane_fid = _map_features(net, to_global, rng)
-  ctrl = net.controlled
-  if plan is not None and len(ctrl):
-    times = np.arange(NUM_STEPS) * 0.1
-    states = sig.lane_states(plan, times)
-    stop_xyz = to_global(np.stack([net.lanes.pts[net.lanes.start[l]] for l in ctrl]))
-    sig_ids = lane_fid[ctrl]
-  else:
-    states = np.zeros((NUM_STEPS, 0), np.int32)
-    stop_xyz = np.zeros((0, 3))
-    sig_ids = np.zeros(0, np.int64)
+  feats, states, stop_xyz, sig_ids = _map_and_signals(net, plan, to_global, rng)
+  for k, t in enumerate(extra, 1):
+    shifted = lambda xy, d=t.shift: to_global(xy + d)
+    f, st, sx, si = _map_and_signals(t.net, t.plan, shifted, t.rng, id_offset=k * _TILE_ID_STRIDE)
+    feats, states = feats + f, np.concatenate([states, st], 1)
+    stop_xyz, sig_ids = np.concatenate([stop_xyz, sx]), np.concatenate([sig_ids, si])
 
   num_steps = NUM_STEPS
   if split == "test":
@@ -190,6 +198,80 @@ def generate_scenario(seed: int, index: int, split: str = "train", family: str |
 class _Sub:
   def __init__(self, **kw):
     self.__dict__.update(kw)
+
+
+def _map_and_signals(net: roads.Network, plan, to_global, rng, id_offset: int = 0):
+  """(map features, signal states i32 [T, S], stop points f64 [S, 3], signal lane ids i64 [S]) of one
+  world; `id_offset` is added to every feature id (and id reference) so tiled worlds never collide."""
+  feats, lane_fid = _map_features(net, to_global, rng)
+  if id_offset:
+    feats = [_offset_ids(f, id_offset) for f in feats]
+    lane_fid = lane_fid + id_offset
+  ctrl = net.controlled
+  if plan is None or not len(ctrl):
+    return feats, np.zeros((NUM_STEPS, 0), np.int32), np.zeros((0, 3)), np.zeros(0, np.int64)
+  states = sig.lane_states(plan, np.arange(NUM_STEPS) * 0.1)
+  stop_xyz = to_global(np.stack([net.lanes.pts[net.lanes.start[l]] for l in ctrl]))
+  return feats, states, stop_xyz, lane_fid[ctrl]
+
+
+def _offset_ids(f: dict, d: int) -> dict:
+  """A map-feature dict with `d` added to its id and to the ids it refers to."""
+  g = dict(f, id=int(f["id"]) + d)
+  for key in ("entry", "exit", "lanes"):
+    if key in g:
+      g[key] = [int(i) + d for i in g[key]]
+  for key in ("left", "right"):
+    if key in g:
+      g[key] = [(int(n[0]) + d,) + tuple(n[1:]) for n in g[key]]
+  return g
+
+
+# Tiled worlds: grid cells (column, row) of tiles 1, 2, ... around world 0 at (0, 0); feature ids of
+# tile k are shifted by k * _TILE_ID_STRIDE (one world has < 1000 features; ids stay int32).
+_TILE_CELLS = ((0, 0), (1, 0), (0, 1), (1, 1), (-1, 0), (-1, 1), (0, -1), (1, -1), (-1, -1))
+_TILE_ID_STRIDE = 100_000
+_TILE_GAP_M = 20.0  # between the lane extents of neighbouring tiles (edges and sidewalks lie in it)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Tile:
+  """One extra world of a tiled scenario: its network, plan, occluded trajectories (local frame of
+  that world), validity, rng (for its map-feature ids) and shift f64 [2] into world 0's frame."""
+  net: roads.Network
+  plan: object
+  tr: behaviour.Trajectories
+  valid: np.ndarray
+  rng: np.random.Generator
+  shift: np.ndarray
+
+
+def _tile_worlds(seed: int, split: str, index: int, tiles: int, family: str | None, net0: roads.Network) -> list:
+  """Worlds 1 .. tiles-1 of a tiled scenario, each from its own SeedSequence (world 0's stream is
+  untouched), centred in grid cells of one size (the largest extent plus a gap), so none overlap."""
+  out = []
+  for k in range(1, tiles):
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), _SPLIT_CODE[split], int(index), k]))
+    _, net, plan, tr, sdc = _simulate(rng, family, f"{split}/{index} tile {k}")
+    valid = tr.valid.copy()
+    keep = np.zeros(len(valid), bool)
+    _occlude(valid, keep, rng)
+    out.append((net, plan, tr, valid, rng))
+  if not out:
+    return []
+  ext = np.stack([net0.extent] + [o[0].extent for o in out])  # [tiles, 4]
+  cell = (ext[:, 2:] - ext[:, :2]).max(0) + _TILE_GAP_M
+  centre = (ext[:, :2] + ext[:, 2:]) / 2
+  return [_Tile(net, plan, tr, valid, rng, centre[0] - centre[k] + cell * np.asarray(_TILE_CELLS[k], float))
+          for k, (net, plan, tr, valid, rng) in enumerate(out, 1)]
+
+
+def _concat_tracks(tr: behaviour.Trajectories, valid: np.ndarray, t: _Tile):
+  """World 0's trajectories (and validity) followed by tile t's, moved into world 0's frame."""
+  o = t.tr
+  moved = dataclasses.replace(o, x=np.where(t.valid, o.x + t.shift[0], 0.0), y=np.where(t.valid, o.y + t.shift[1], 0.0))
+  cat = {f.name: np.concatenate([getattr(tr, f.name), getattr(moved, f.name)]) for f in dataclasses.fields(tr)}
+  return behaviour.Trajectories(**cat), np.concatenate([valid, t.valid])
 
 
 def _map_features(net: roads.Network, to_global, rng):
@@ -232,17 +314,18 @@ def _map_features(net: roads.Network, to_global, rng):
 # Datasets.
 
 def _work(task):
-  seed, split, start, stop, max_tracks = task
-  return [generate_scenario(seed, i, split, max_tracks=max_tracks) for i in range(start, stop)]
+  seed, split, start, stop, max_tracks, tiles = task
+  return [generate_scenario(seed, i, split, max_tracks=max_tracks, tiles=tiles) for i in range(start, stop)]
 
 
 def write_dataset(output: str, num_scenarios: int, seed: int, shards: int = 1, split: str = "train",
                   workers: int = 1, progress: bool = True, chunk: int = 4,
-                  max_tracks: int = behaviour.MAX_TRACKS) -> list[str]:
+                  max_tracks: int = behaviour.MAX_TRACKS, tiles: int = 1) -> list[str]:
   """Writes `num_scenarios` scenarios as `output/<split>.tfrecord-0000k-of-0000K`; returns the paths.
 
   Shard k holds the contiguous indices [k*N//K, (k+1)*N//K). Workers generate chunks in parallel;
-  shards are written atomically, in order, as soon as all their chunks are in.
+  shards are written atomically, in order, as soon as all their chunks are in. `tiles`: see
+  `generate_scenario` (4 gives WOMD-shaped scenes).
   """
   if split not in _SPLIT_CODE:
     raise UserError(f"--split: unknown split {split!r} (expected one of {', '.join(SPLITS)})")
@@ -260,7 +343,7 @@ def write_dataset(output: str, num_scenarios: int, seed: int, shards: int = 1, s
   tasks, owner = [], []
   for k, (a, b) in enumerate(bounds):
     for c in range(a, b, chunk):
-      tasks.append((seed, split, c, min(c + chunk, b), int(max_tracks)))
+      tasks.append((seed, split, c, min(c + chunk, b), int(max_tracks), int(tiles)))
       owner.append(k)
   from tqdm import tqdm
 

@@ -274,16 +274,50 @@ def resolve_paths(spec: str) -> list[str]:
   return paths
 
 
-def stats_for_paths(paths, progress: bool = True) -> dict:
+def stats_for_paths(paths, progress: bool = True, data_cfg=None, neighbour_targets: int | None = None,
+                    graphs: dict | None = None) -> dict:
+  """`dataset_stats` of every scenario in `paths`; with a data config also "neighbours" (`neighbour_stats`
+  of the scenes `preprocess.build_scene` makes at that config), in the same pass over the files."""
   from tqdm import tqdm
   import sys
+
+  scenes = []
 
   def gen():
     for p in tqdm(paths, desc="dataset stats", unit="file", file=sys.stderr, disable=not progress):
       for _, sc in read_scenarios(p):
+        if data_cfg is not None:
+          scenes.append(_scene_histograms(sc, data_cfg, graphs, neighbour_targets))
         yield sc
 
-  return dataset_stats(gen())
+  st = dataset_stats(gen())
+  if data_cfg is not None:
+    st["neighbours"] = neighbour_stats(scenes, graphs, neighbour_targets)
+  return st
+
+
+def _scene_histograms(sc: Scenario, data_cfg, graphs: dict, max_targets: int | None):
+  """The scene's neighbour histograms at every preset's radii, or None when it does not fit the config."""
+  from decompgail_jax.data import neighbours as nbr
+  from decompgail_jax.data.preprocess import build_scene
+  from decompgail_jax.errors import ScenarioError
+  try:
+    scene, _ = build_scene(sc, data_cfg)
+  except ScenarioError:
+    return None
+  return nbr.scene_histograms(scene, graphs, max_targets)
+
+
+def neighbour_stats(per_scene: list, graphs: dict, max_targets: int | None = None) -> dict:
+  """scenes / skipped (did not fit the data config), targets_per_scene, and per preset and graph the
+  histogram summary at the preset's cap (neighbours.preset_table) from per-scene histograms."""
+  from decompgail_jax.data import neighbours as nbr
+  hists = {}
+  for h in per_scene:
+    if h is not None:
+      hists = nbr.add_histograms(hists, h)
+  return {"scenes": sum(h is not None for h in per_scene), "skipped": sum(h is None for h in per_scene),
+          "targets_per_scene": max_targets, "table": nbr.preset_table(hists, graphs), "histograms": hists}
 
 
 def format_summary(st: dict) -> str:
@@ -306,4 +340,11 @@ def format_summary(st: dict) -> str:
   lines.append(f"agents per scenario p1/p50/max: {a['p1']:.0f}/{a['p50']:.0f}/{a['max_abs']:.0f} (mean {a['mean']:.1f})")
   lines.append(f"map features per scenario: {json.dumps(st['map_features_per_scenario'])}")
   lines.append(f"signals: {json.dumps(st['signals'])}")
+  if "neighbours" in st:
+    from decompgail_jax.data import neighbours as nbr
+    nb = st["neighbours"]
+    k = nb["targets_per_scene"]
+    lines.append(nbr.format_table(nb["table"], f"neighbours within radius per target, {nb['scenes']} scenes "
+                                  f"({nb['skipped']} did not fit the data config; "
+                                  f"{'all targets' if k is None else f'<= {k} targets per graph and scene'})"))
   return "\n".join(lines)

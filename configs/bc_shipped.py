@@ -1,0 +1,37 @@
+"""The recipe of the shipped BC policy (`decompgail_jax/assets/bc_nano_synthetic/`): SMART-nano on
+6000 synthetic training scenes with the demo's scene sizes, so bin/demo's caches take it as is.
+
+  bin/make_synthetic --output data/synthetic_bc --split train --num-scenarios 6000 --seed 0 --shards 12 --max-tracks 32
+  bin/make_synthetic --output data/synthetic_bc --split val --num-scenarios 32 --seed 0 --max-tracks 32
+  bin/preprocess --input 'data/synthetic_bc/train.tfrecord*' --output data/cache_bc/training --split training --config configs/bc_shipped.py
+  bin/preprocess --input 'data/synthetic_bc/val.tfrecord*' --output data/cache_bc/validation --split validation --config configs/bc_shipped.py
+  bin/train_bc --config configs/bc_shipped.py:data/cache_bc --workdir runs/bc_shipped
+
+The validation split is the demo's (seed 0, 32 scenes); the training split's first 400 scenes are
+the demo's training split. Checkpoints every 200 updates are all kept (the learning curve's
+closed-loop points are evaluated from them).
+"""
+import os
+
+import ml_collections
+
+from decompgail_jax.data.config import default_data_config
+from decompgail_jax.models.presets import model_config
+from decompgail_jax.tokens.config import synthetic_tokens_config
+from decompgail_jax.train.bc import default_train_config
+
+
+def get_config(arg=None):
+  root = arg or "data/cache_bc"
+  c = ml_collections.ConfigDict()
+  c.data = default_data_config()
+  c.tokens = synthetic_tokens_config()
+  c.model = model_config("nano")
+  c.model.vocab_size = c.tokens.vocab_size
+  c.train = default_train_config()
+  c.train.train_cache, c.train.eval_cache = os.path.join(root, "training"), os.path.join(root, "validation")
+  c.data.max_agents = 32        # the demo's scene sizes (configs/demo.py data_overrides)
+  c.data.max_map_tokens = 512
+  c.train.update(dict(global_batch=4, num_steps=1200, learning_rate=1e-3, warmup_steps=100, min_lr_ratio=0.01,
+                      log_every=25, eval_every=200, eval_max_batches=8, checkpoint_every=200, keep=8, keep_best=1))
+  return c
