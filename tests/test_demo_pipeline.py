@@ -16,6 +16,8 @@ import sys
 import numpy as np
 import pytest
 
+from decompgail_jax.viz.tables import parse_markdown_table
+
 pytestmark = pytest.mark.slow  # about 5-10 min on 2 busy CPU cores, XLA compilation mostly
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -87,15 +89,6 @@ def demo(tmp_path_factory):
               report=(root / "run" / "report.md").read_text(), report_mtime=report_mtime)
 
 
-def _table(text: str) -> dict[str, list[str]]:
-  rows = {}
-  for line in text.splitlines():
-    if line.startswith("| ") and not line.startswith("| Model"):
-      cells = [c.strip() for c in line.strip().strip("|").split("|")]
-      rows[cells[0]] = cells[1:]
-  return rows
-
-
 AHEAD = {"jit(rollout_program)": 1, "jit(collect_stage)": 1, "jit(policy_stage)": 1, "jit(disc_stage)": 2}
 
 
@@ -121,7 +114,7 @@ def test_report_has_every_section(demo):
 
 
 def test_table_has_a_row_per_model_matching_the_evaluations(demo):
-  rows = _table(demo["report"])
+  rows = parse_markdown_table(demo["report"])
   assert list(rows)[:5] == ROWS[:5] and sorted(rows) == sorted(ROWS)
   header = next(l for l in demo["report"].splitlines() if l.startswith("| Model"))
   assert "Metametric" in header and "minADE" in header
@@ -201,4 +194,4 @@ def test_second_run_reuses_every_stage(demo):
     assert f"{name}.json: reused" in log
   assert "decompgail_scores.npz: reused" in log and "BC nano: 2 updates, already done" in log
   assert os.stat(demo["run"] / "report.md").st_mtime_ns > demo["report_mtime"]
-  assert _table(demo["report"]) == _table(demo["first"][demo["first"].index("## Realism"):])
+  assert parse_markdown_table(demo["report"]) == parse_markdown_table(demo["first"][demo["first"].index("## Realism"):])

@@ -3,6 +3,7 @@
 import math
 
 from decompgail_jax.demo import report
+from decompgail_jax.viz.tables import parse_markdown_table
 
 
 def _ev(meta, coll=0.9):
@@ -58,15 +59,6 @@ def test_spread_claims_average_over_seed_logs(tmp_path):
          "half of training 0.200 vs 0.100 (mean over 2 seeds)." in both
 
 
-def _table_rows(text):
-  rows = {}
-  for line in text.splitlines():
-    if line.startswith("| ") and not line.startswith("| Model"):
-      cells = [c.strip() for c in line.strip().strip("|").split("|")]
-      rows[cells[0]] = cells[1:]
-  return rows
-
-
 def test_baseline_rows_in_order_with_finite_numbers(tmp_path):
   from decompgail_jax.demo import pipeline
   baselines = {label: _ev(m) for (_, label), m in zip(pipeline.BASELINES, (0.9, 0.85, 0.4, 0.5))}
@@ -74,7 +66,7 @@ def test_baseline_rows_in_order_with_finite_numbers(tmp_path):
                              runs={"DecompGAIL": [_ev(0.75)]}, logs={"DecompGAIL": _log(0.05)}, seeds=[0],
                              figures={}, timings={"total": 1.0}, settings={})
   text = open(path).read()
-  rows = _table_rows(text)
+  rows = parse_markdown_table(text)
   assert list(rows) == ["Log replay", "Tokenized log", "Stand-still", "Constant velocity", "BC (w/o DecompGAIL)",
                         "DecompGAIL"]
   assert [float(rows[n][0].strip("*")) for n in ("Tokenized log", "Stand-still")] == [0.85, 0.4]

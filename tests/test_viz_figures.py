@@ -60,3 +60,17 @@ def test_stability_figure_without_evaluations_says_so(tmp_path):
   note = right(empty)
   assert (note < 200).any(), "the empty panel shows no note"
   assert not np.array_equal(note, right(full))
+
+
+def test_learning_curve_figure(tmp_path):
+  from decompgail_jax.viz.learning_curve import learning_curve_figure
+  recs = [{"step": s, "loss": 7.0 - s / 100, "accuracy": s / 1000} for s in range(25, 401, 25)]
+  recs += [{"step": s, "val_loss": 6.5 - s / 120, "val_accuracy": s / 1200} for s in (200, 400)]
+  buckets = lambda m: {"realism_meta_metric": m, "min_ade": 10 * (1 - m), "simulated_collision_rate": 0.5 - m / 2}
+  out = learning_curve_figure(recs, {200: buckets(0.6), 400: buckets(0.7)}, tmp_path / "curve.png",
+                              baselines={"Stand-still": buckets(0.78)})
+  img = iio.imread(out)
+  assert img.ndim == 3 and img.shape[1] > 3 * img.shape[0] // 2  # three panels side by side
+  assert not list(tmp_path.glob(".tmp-*"))  # written atomically
+  with pytest.raises(UserError, match="no records"):
+    learning_curve_figure([], {}, tmp_path / "empty.png")

@@ -8,7 +8,9 @@ first N scenes of the cache (R rollouts each, the WOSAC sampler of `sim.config.r
 unless --top-k / --temperature say otherwise) and the JAX metrics score them. One JSON per step,
 `OUT/step_<N>.json` (the metrics plus what was scored); a step whose JSON matches the request is
 reused, so a stopped run resumes. --checkpoint also takes a shipped policy's name
-(`decompgail_jax.pretrained.NAMES`). The last line is a table of the steps.
+(`decompgail_jax.pretrained.NAMES`). --baselines also scores the demo's baselines on the same scenes
+(`OUT/baseline_<kind>.json`: log replay, tokenized log, stand-still, constant velocity). The output
+ends with a table of the baselines and the steps.
 """
 from __future__ import annotations
 
@@ -52,6 +54,7 @@ def main(argv) -> int:
   p.add_argument("--batch", type=int, default=2, help="scenes per rollout call")
   p.add_argument("--threads", type=int, default=2, help="rollout calls in flight")
   p.add_argument("--out", required=True, help="folder of the per-step JSON files")
+  p.add_argument("--baselines", action="store_true", help="also score the baselines on the same scenes")
   a = p.parse_args(argv)
   import ml_collections
 
@@ -84,27 +87,38 @@ def main(argv) -> int:
   if len(ids) < a.num_scenes:
     raise UserError(f"{a.cache}: holds {len(ids)} scenes, fewer than --num-scenes {a.num_scenes}")
   os.makedirs(a.out, exist_ok=True)
-  table_rows = []
+
+  def cached(path, key, make):
+    """The evaluation JSON at `path` if it scored `key`, else `make()` rollouts scored and written there."""
+    if os.path.isfile(path):
+      with open(path) as f:
+        res = json.load(f)
+      if res.get("demo") == key:
+        return res
+    return pl.evaluate(scenes, ids, make(), path, key=key)
+
+  rows = []
+  if a.baselines:
+    for kind, label in pl.BASELINES:
+      key = {"baseline": kind, "scenario_ids": list(ids), "num_rollouts": a.num_rollouts,
+             "vocab_hash": vocab.content_hash}
+      res = cached(os.path.join(a.out, f"baseline_{kind}.json"), key,
+                   lambda k=kind: pl.baseline_rollouts(scenes, k, a.num_rollouts, table,
+                                                       float(config.tokens.heading_threshold)))
+      rows.append((label, res["buckets"]))
   for step in steps:
     key = {"checkpoint": os.path.abspath(ckpt_dir), "step": step, "scenario_ids": list(ids),
            "num_rollouts": a.num_rollouts, "seed": a.seed, "top_k": rcfg.top_k, "temperature": rcfg.temperature,
            "distribution": rcfg.distribution}
-    path = os.path.join(a.out, f"step_{step}.json")
-    res = None
-    if os.path.isfile(path):
-      with open(path) as f:
-        res = json.load(f)
-      if res.get("demo") != key:
-        res = None
-    if res is None:
+
+    def make(step=step):
       params = checkpointing.restore_params(ckpt_dir, step, vocab_hash=vocab.content_hash)
-      ro = pl.policy_rollouts(model, params, table, scenes, a.num_rollouts, a.seed, a.batch, rollout_cfg=rcfg,
-                              threads=a.threads)
-      res = pl.evaluate(scenes, ids, ro, path, key=key)
-    table_rows.append((step, res["buckets"]))
-  print("step  " + "  ".join(ROWS))
-  for step, b in table_rows:
-    print(f"{step:5d}  " + "  ".join(f"{b[r]:.4f}" for r in ROWS))
+      return pl.policy_rollouts(model, params, table, scenes, a.num_rollouts, a.seed, a.batch, rollout_cfg=rcfg,
+                                threads=a.threads)
+    rows.append((f"step {step}", cached(os.path.join(a.out, f"step_{step}.json"), key, make)["buckets"]))
+  print(f"{'run':18s}  " + "  ".join(ROWS))
+  for name, b in rows:
+    print(f"{name:18s}  " + "  ".join(f"{b[r]:{len(r)}.4f}" for r in ROWS))
   return 0
 
 

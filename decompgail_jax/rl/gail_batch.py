@@ -19,7 +19,8 @@ import jax.numpy as jnp
 import optax
 
 from decompgail_jax.models.agent_decoder import AgentInputs
-from decompgail_jax.models.discriminator import DiscOutput, pair_graph
+from decompgail_jax.models.discriminator import (DiscOutput, continuous_inputs, interpolate_continuous, pair_graph,
+                                                 with_continuous_inputs)
 from decompgail_jax.models.map_encoder import MapFeatures
 from decompgail_jax.models.policy import SmartPolicy, agent_inputs
 from decompgail_jax.rl import penalties, ppo
@@ -163,9 +164,11 @@ def _terms(s: Scores, cfg: GailLossConfig):
 def step_logit(out: DiscOutput, valid, cfg: GailLossConfig):
   """Per agent step, all T steps: the weighted sum of the enabled logit terms, 0 where not scored.
 
-  (what gradient penalties differentiate: f32 [..., A, T]; valid bool [..., A, D])."""
+  (what gradient penalties differentiate: f32 [..., A, T]; valid bool [..., A, D]). The weights
+  w_ij are the loss's fixed weighting of the terms, not part of D: constants to the penalty."""
   s = scored(out, valid)
   scene, inter, w = _terms(s, cfg)
+  w = None if w is None else jax.lax.stop_gradient(w)
   z = jnp.zeros(s.valid.shape, jnp.float32)
   if scene is not None:
     z = z + scene
@@ -176,35 +179,54 @@ def step_logit(out: DiscOutput, valid, cfg: GailLossConfig):
   return jnp.pad(z, pad)
 
 
-def gradient_penalty(disc, params, data: SceneData, e_out: DiscOutput, p_out: DiscOutput, cfg: GailLossConfig,
-                     key, limit=None) -> jnp.ndarray:
-  """cfg.gradient_penalty w.r.t. the node inputs (stop_gradient), one row per agent step.
+def _penalty_sequences(data: SceneData, kind: str):
+  """What a penalty differentiates at: (seqs AgentInputs [S, R', A, T], scored valid bool [S, R', A, D],
+  x_real, x_fake f32 [S, R', A, T, 11] continuous inputs); R' = 1 for R1 (the expert), else R.
 
-  R1 differentiates at the expert sequences, R2 at the policy sequences, WGAN-GP at
-  interpolations between an expert and a policy sequence's node inputs, in the policy sequence's
-  graph. Rows of unscored steps have zero gradient and count in the mean (as padding).
+  WGAN-GP's sequences are the rollouts with the agent steps valid in both them and the expert
+  (an interpolate needs both ends)."""
+  R = data.valid_policy.shape[1]
+  expert = jax.tree.map(lambda a: jnp.repeat(a[:, None], 1 if kind == "r1" else R, 1), data.expert)
+  x_real = continuous_inputs(expert)
+  if kind == "r1":
+    return expert, data.valid_expert[:, None], x_real, x_real
+  x_fake = continuous_inputs(data.policy)
+  if kind == "r2":
+    return data.policy, data.valid_policy, x_real, x_fake
+  both = data.policy.replace(valid=data.policy.valid & expert.valid)
+  return both, data.valid_policy & data.valid_expert[:, None], x_real, x_fake
+
+
+def gradient_penalty(disc, params, data: SceneData, cfg: GailLossConfig, key, limit=None) -> jnp.ndarray:
+  """cfg.gradient_penalty w.r.t. the discriminator's continuous inputs (`continuous_inputs`: each
+  agent step's pose and token box; the graph, motion and edge features are recomputed from them).
+
+  One row per agent step; the mean runs over the scored ones (valid_expert / valid_policy:
+  simulated agent, valid at the step, real scene): history steps are context, not samples, and
+  padding neither counts nor dilutes. R1 differentiates at the expert sequences, R2 at the
+  rollouts, WGAN-GP at x_p + e (x_e - x_p) between a rollout and its scene's expert sequence with
+  one e ~ U[0, 1) per (scene, rollout): a whole sequence moves together, so displacements and
+  relative poses stay between the two samples' (a per-row e would make motions neither has).
   """
   kind = cfg.gradient_penalty
   if kind == "none":
     return jnp.zeros((), jnp.float32)
-  xe = jax.lax.stop_gradient(e_out.embedding)  # [S, A, T, H]
-  xp = jax.lax.stop_gradient(p_out.embedding)  # [S, R, A, T, H]
-  H = xe.shape[-1]
-  if kind == "r1":
-    def d_fn(rows):
-      x = rows.reshape(xe.shape)
-      out = jax.vmap(lambda mf, inp, xx: _apply(disc, params, mf, inp, xx, limit))(data.map_feats, data.expert, x)
-      return step_logit(out, data.valid_expert, cfg).reshape(-1)
-    x_real, x_fake = xe.reshape(-1, H), xe.reshape(-1, H)
-  else:
-    def d_fn(rows):
-      x = rows.reshape(xp.shape)
-      out = jax.vmap(lambda mf, inp, xx: jax.vmap(lambda i, x1: _apply(disc, params, mf, i, x1, limit))(inp, xx))(
-          data.map_feats, data.policy, x)
-      return step_logit(out, data.valid_policy, cfg).reshape(-1)
-    x_real = jnp.broadcast_to(xe[:, None], xp.shape).reshape(-1, H)
-    x_fake = xp.reshape(-1, H)
-  return penalties.gradient_penalty(kind, d_fn, x_real, x_fake, key)
+  seqs, valid, x_real, x_fake = _penalty_sequences(data, kind)
+  shape = x_real.shape  # [S, R', A, T, F]
+
+  def d_fn(rows):  # [S R' A T, F] -> step logits [S R' A T]
+    inp = with_continuous_inputs(seqs, rows.reshape(shape))
+    out = jax.vmap(lambda mf, ss: jax.vmap(lambda i: _apply(disc, params, mf, i, None, limit))(ss))(
+        data.map_feats, inp)
+    return step_logit(out, valid, cfg).reshape(-1)
+
+  def mix(xr, xf, k):  # one e per (scene, rollout) sequence
+    eps = jax.random.uniform(k, shape[:2] + (1, 1, 1))
+    return interpolate_continuous(xr.reshape(shape), xf.reshape(shape), eps).reshape(xr.shape)
+
+  rows_valid = jnp.pad(valid, [(0, 0)] * 3 + [(H0, 0)]).reshape(-1)  # history steps: not rows
+  flat = lambda x: x.reshape(-1, shape[-1])
+  return penalties.gradient_penalty(kind, d_fn, flat(x_real), flat(x_fake), key, rows_valid, mix)
 
 
 def disc_loss(params, disc, data: SceneData, cfg: GailLossConfig, key, limit=None) -> tuple[jnp.ndarray, dict]:
@@ -217,7 +239,7 @@ def disc_loss(params, disc, data: SceneData, cfg: GailLossConfig, key, limit=Non
   es, ei, we = _terms(e, cfg)
   ps, pi, wp = _terms(p, cfg)
   bce, parts = rw.discriminator_bce(es, ps, ei, pi, we, wp, e.valid, p.valid)
-  gp = gradient_penalty(disc, params, data, e_out, p_out, cfg, key, limit)
+  gp = gradient_penalty(disc, params, data, cfg, key, limit)
   loss = bce + cfg.gp_weight * gp
   aux = {"expert": jax.lax.stop_gradient(e), "policy": jax.lax.stop_gradient(p), "bce": bce, "gp": gp}
   aux.update(parts)

@@ -51,6 +51,20 @@ def series(records: Sequence[dict], key: str, step_key: str = "step") -> tuple[n
   return np.asarray(xs, np.float64), np.asarray(ys, np.float64)
 
 
+def save_figure(fig, path: str | os.PathLike) -> str:
+  """Lays out a matplotlib `Figure` and writes it to `path` as PNG, atomically; returns the path."""
+  from decompgail_jax.viz.render import atomic_target
+  fig.tight_layout()
+  tmp = atomic_target(path, ".png")
+  try:
+    fig.savefig(tmp, format="png")
+    os.replace(tmp, path)
+  finally:
+    if os.path.exists(tmp):
+      os.remove(tmp)
+  return os.fspath(path)
+
+
 def stability_figure(logs: Mapping[str, str | os.PathLike | Sequence[dict]], path: str | os.PathLike,
                      score_mean_key: str = "disc/policy_score_mean", score_std_key: str = "disc/policy_score_std",
                      metric_key: str = "eval/metametric", step_key: str = "step", equilibrium: float | None = 0.5,
@@ -66,8 +80,6 @@ def stability_figure(logs: Mapping[str, str | os.PathLike | Sequence[dict]], pat
   """
   from matplotlib.backends.backend_agg import FigureCanvasAgg
   from matplotlib.figure import Figure
-
-  from decompgail_jax.viz.render import atomic_target
 
   records = {name: (read_jsonl(src) if isinstance(src, (str, os.PathLike)) else list(src)) for name, src in logs.items()}
   fig = Figure(figsize=(11, 4), dpi=dpi)
@@ -102,12 +114,4 @@ def stability_figure(logs: Mapping[str, str | os.PathLike | Sequence[dict]], pat
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
       ax.legend(fontsize=8)
-  fig.tight_layout()
-  tmp = atomic_target(path, ".png")
-  try:
-    fig.savefig(tmp, format="png")
-    os.replace(tmp, path)
-  finally:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-  return os.fspath(path)
+  return save_figure(fig, path)

@@ -10,7 +10,7 @@ import os
 from typing import Mapping, Sequence
 
 from decompgail_jax.errors import UserError
-from decompgail_jax.viz.figures import series
+from decompgail_jax.viz.figures import save_figure, series
 
 
 def learning_curve_figure(records: Sequence[dict], closed_loop: Mapping[int, Mapping[str, float]],
@@ -24,8 +24,6 @@ def learning_curve_figure(records: Sequence[dict], closed_loop: Mapping[int, Map
   """
   from matplotlib.backends.backend_agg import FigureCanvasAgg
   from matplotlib.figure import Figure
-
-  from decompgail_jax.viz.render import atomic_target
 
   if not records:
     raise UserError("learning curve: the training log has no records")
@@ -59,12 +57,4 @@ def learning_curve_figure(records: Sequence[dict], closed_loop: Mapping[int, Map
     ax.grid(alpha=0.3)
   for ax in (ax_l, ax_a):
     ax.legend(fontsize=8)
-  fig.tight_layout()
-  tmp = atomic_target(path, ".png")
-  try:
-    fig.savefig(tmp, format="png")
-    os.replace(tmp, path)
-  finally:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-  return os.fspath(path)
+  return save_figure(fig, path)

@@ -129,6 +129,17 @@ def markdown_table(names, rows, columns=COLUMNS, digits: int = 4, bold_best: boo
   return "\n".join(lines) + "\n"
 
 
+def parse_markdown_table(text: str) -> dict[str, list[str]]:
+  """{first cell: the other cells} of every body row of the `markdown_table`s in `text` (the inverse
+  reading, for checking reports)."""
+  rows = {}
+  for line in text.splitlines():
+    if line.startswith("| ") and not line.startswith("| Model"):
+      cells = [c.strip() for c in line.strip().strip("|").split("|")]
+      rows[cells[0]] = cells[1:]
+  return rows
+
+
 def run_names(paths) -> list[str]:
   """File stems; where two stems collide, the parent directory is prefixed (runs/a/eval.json -> a/eval)."""
   paths = [os.fspath(p) for p in paths]
