@@ -69,12 +69,12 @@ def get_config(arg=None):
   c.bc_batch = 2 if quick else 4
   c.bc_eval = not quick  # the report does not read it; --quick saves its compile
   c.bc_overrides = []  # more overrides of configs/bc_nano.py (its train section)
-  # Fine-tunes: method name -> config file spec (relative to the repository root).
-  c.methods = ml_collections.ConfigDict({
-      "DecompGAIL": "configs/decompgail.py",
-      "PS-GAIL (all)": "configs/ps_gail.py:all",
-      "PS-GAIL (5)": "configs/ps_gail.py:k5",
-  })
+  # Fine-tunes: method name -> config file spec (relative to the repository root). The demo fine-tunes
+  # DecompGAIL briefly; the comparison with PS-GAIL over seeds is the study's (docs/study/); the long
+  # and smoke variants run all three.
+  all_methods = {"DecompGAIL": "configs/decompgail.py", "PS-GAIL (all)": "configs/ps_gail.py:all",
+                 "PS-GAIL (5)": "configs/ps_gail.py:k5"}
+  c.methods = ml_collections.ConfigDict(all_methods if long or arg == "smoke" else {"DecompGAIL": all_methods["DecompGAIL"]})
   c.gail_batch = 2 if quick else 4
   # Optimised XLA for the iteration: level 0 (gail.fast_compile) compiles its three stages somewhat
   # faster but makes every iteration slower, a net loss on 2 CPU cores after a few iterations.

@@ -68,10 +68,10 @@ def test_tokenized_log_is_the_log_within_tokenization_error(scene):
   assert err[fut_ok].max() < 0.6 and err[fut_ok].mean() < 0.2, (err[fut_ok].max(), err[fut_ok].mean())
   assert 0.0 < err[fut_ok].mean()  # tokens, not the log itself
   np.testing.assert_array_equal(r.z[0, :6], 1.0)  # z held at step 10's
-  # an ended track holds where it was last seen, never at the stored (0, 0)
+  # an ended track follows the log as stored (WOSAC's log replay: it leaves the scene)
   for a, end in ENDS.items():
-    np.testing.assert_array_equal(out[a, end - 11:], np.broadcast_to(out[a, end - 12], (91 - end, 2)))
-  assert np.linalg.norm(out, axis=-1).min() > 2000.0
+    np.testing.assert_array_equal(out[a, end - 11:], xyz[a, end:, :2])
+  assert np.linalg.norm(out[fut_ok], axis=-1).min() > 2000.0  # never at (0, 0) while the log is valid
   # padding agents stay at the origin
   assert (r.x[:, 6:] == 0).all() and (r.y[:, 6:] == 0).all()
   with pytest.raises(ValueError, match="vocabulary table"):

@@ -268,7 +268,7 @@ def _ending_log():
   return d["agent_xyz"][..., :2], d["agent_valid"] & d["agent_mask"][:, None], np.flatnonzero(d["agent_mask"])
 
 
-def test_log_replay_of_ending_tracks_follows_the_log_then_holds(replay):
+def test_log_replay_of_ending_tracks_follows_the_stored_log(replay):
   o = _pick(replay["out"], ENDING)
   xy, valid, real = _ending_log()
   out = np.stack([o.x, o.y], -1)  # [R, A, 80, 2], steps 11..90
@@ -279,19 +279,20 @@ def test_log_replay_of_ending_tracks_follows_the_log_then_holds(replay):
     err = np.linalg.norm(out[:, a] - xy[None, a, 11:], axis=-1)  # [R, 80]
     # at every valid log step the 10 Hz output is the log within the tokenization error (V = 64) ...
     assert err[:, fut_ok].max() < 0.6, (a, err[:, fut_ok].max())
-    # ... and once the log has ended it stays exactly where it was last seen (its output at that step)
-    seen = out[:, a, last - 11]  # every real agent is valid at step 10 and later
+    # ... and once the log has ended its 10 Hz output is the log as stored (WOSAC's log replay: it leaves)
     after = np.arange(11, 91) > last
-    np.testing.assert_array_equal(out[:, a, after], np.broadcast_to(seen[:, None], out[:, a, after].shape))
-    # its token-rate poses too (no re-anchoring on the stored (0, 0) of invalid steps)
+    np.testing.assert_array_equal(out[:, a, after], np.broadcast_to(xy[a, 11:][after], out[:, a, after].shape))
+    # while its token-rate chain holds where it was last seen (no re-anchoring on the stored (0, 0))
     tok_after = 5 * np.arange(3, 19) > last
-    held = o.pos[:, a, 2:][:, tok_after]
-    np.testing.assert_array_equal(held, np.broadcast_to(seen[:, None], held.shape))
-  # nothing goes near the origin, where WOMD stores invalid steps (the scene lies ~3200 m away)
-  assert np.linalg.norm(out[:, real], axis=-1).min() > 3000.0
+    if tok_after.any():
+      held = o.pos[:, a, 2:][:, tok_after]
+      first = held[:, :1]
+      np.testing.assert_array_equal(held, np.broadcast_to(first, held.shape))
+      assert np.linalg.norm(first - xy[a, 5 * (last // 5)], axis=-1).max() < 0.6  # its last valid token end
+  # the chain never goes near the origin, where WOMD stores invalid steps (the scene lies ~3200 m away)
   assert np.linalg.norm(o.pos[:, real, 2:], axis=-1).min() > 3000.0  # decisions (history token 0 may be 0)
-  # a track ending mid-token (agent 1, last seen at step 32): the raw log at 31, 32, then held; one
-  # ending at a token end (agent 2, step 70) holds its tokenized pose there
+  # a track ending mid-token (agent 1, last seen at step 32): the raw log at 31, 32; one ending at a
+  # token end (agent 2, step 70) is at its tokenized pose there
   np.testing.assert_allclose(out[:, 1, 31 - 11:33 - 11], np.broadcast_to(xy[1, 31:33], (2, 2, 2)), atol=1e-4)
   assert 0.0 < np.linalg.norm(out[:, 2, 70 - 11] - xy[2, 70], axis=-1).max() < 0.6
 

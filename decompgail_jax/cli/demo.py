@@ -6,9 +6,10 @@
 1. generate the synthetic train / val / test splits (once, into data/synthetic/), preprocess them;
 2. evaluate the baselines: log replay, the tokenized log (the log through the vocabulary: its
    ceiling), stand-still and constant velocity (JAX WOSAC 2025 metrics, 32 rollouts per scene);
-3. BC-pretrain SMART-nano, evaluate it;
-4. fine-tune from the same BC checkpoint with DecompGAIL, PS-GAIL (all neighbours) and PS-GAIL
-   (5 neighbours), N seeds each, evaluate each;
+3. take the shipped BC policy (`bc_init`, decompgail_jax/assets/bc_nano_synthetic) or, with
+   --retrain-bc, BC-pretrain SMART-nano here; evaluate it;
+4. fine-tune from that BC checkpoint with the configured methods (DecompGAIL; :long and :smoke also
+   PS-GAIL with all and with 5 neighbours), N seeds each, evaluate each;
 5. write runs/demo/report.md with the table, the stability figure and the reward / realism figures.
 """
 from __future__ import annotations

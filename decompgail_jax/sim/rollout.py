@@ -19,13 +19,14 @@ starts from its raw step-10 pose (after gap filling and back-extrapolation this 
 Log replay (`cfg.teacher_forced`, `log_replay`): the decisions are the tokenized log's tokens. The
 tokenizer fills gaps inside a track (`agent_tok.fill_gaps`) and extrapolates late starts back to
 step 5, so a simulated agent's log token is invalid only once its track has ended (the agent left
-or is no longer observed). There it is invalid for the model and follows the log itself: its
-10 Hz poses are the raw log where valid (`scene.agent_xyz`, steps 11..90), else it holds its last
-pose; a token end re-anchors on the raw log pose (as the tokenizer does) only where that pose is
-valid, else holds. So an agent whose log ends stays where it was last seen and never jumps to
-WOMD's stored (0, 0) of invalid steps; the WOSAC metrics mask the steps where the log is invalid,
-so holding only keeps it from driving into others. Where log tokens are valid, token indices and
-token-rate poses reproduce `tokenize_scene`. These poses depend on no params: `tokenized_log` gives
+or is no longer observed). There it is invalid for the model, and its 10 Hz output is the raw log
+as stored (`scene.agent_xyz`, steps 11..90): the log where valid, WOMD's stored values (0, 0) where
+not, exactly as the WOSAC tools' log replay submits it. WOSAC scores every simulated step as valid,
+so an agent held where it was last seen would stand in the way of the agents behind it; following
+the stored log it leaves the scene as it does in the log. Its token-rate pose (the chain, which
+the model would read) re-anchors on the raw log pose only where that pose is valid, else holds:
+never on the stored (0, 0). Where log tokens are valid, token indices and token-rate poses
+reproduce `tokenize_scene`. These poses depend on no params: `tokenized_log` gives
 them (the "tokenized log" baseline, the vocabulary's ceiling) without a model.
 
 Keys: scene s uses keys[s] (or fold_in(key, s) for a scalar key), rollout r fold_in(scene key, r),
@@ -119,28 +120,13 @@ def held_z(scene: Scene):
   return jnp.where(scene.agent_mask, scene.agent_xyz[:, CURRENT_INDEX, 2], 0.0).astype(jnp.float32)
 
 
-def _hold_invalid(xy, head, valid, p0, h0):
-  """The 10 Hz log where valid, else the last pose (forward fill from (p0, h0)).
-
-  xy [A, 5, 2], head [A, 5], valid [A, 5], p0 [A, 2], h0 [A]. Returns (xy [A, 5, 2], head [A, 5]).
-  """
-  ps, hs = [], []
-  p, h = p0, h0
-  for j in range(xy.shape[1]):  # 5 sub-steps: a static loop
-    p = jnp.where(valid[:, j, None], xy[:, j], p)
-    h = jnp.where(valid[:, j], head[:, j], h)
-    ps.append(p)
-    hs.append(h)
-  return jnp.stack(ps, 1), jnp.stack(hs, 1)
-
-
 def log_replay(table: agent_tok.VocabTable, scene: Scene, tokens: agent_tok.AgentTokens, sim, pos0, head0) -> LogReplay:
   """The 16 log-replay decisions of one scene from the start pose (pos0 [A, 2], head0 [A]); sim bool [A].
 
   A valid log token is placed at the current pose (the tokenizer's chain). An invalid one (the
-  track has ended) follows the raw 10 Hz log where valid, else holds the last pose, and its end
-  re-anchors on the raw token-rate pose only where that is valid (module docstring). Agents not
-  simulated hold their pose. Pure; depends on no params.
+  track has ended) outputs the raw 10 Hz log as stored, and its end re-anchors on the raw token-rate
+  pose only where that is valid, else holds (module docstring). Agents not simulated hold their
+  pose. Pure; depends on no params.
   """
   A = sim.shape[0]
   h = NUM_HISTORY_TOKENS
@@ -148,24 +134,22 @@ def log_replay(table: agent_tok.VocabTable, scene: Scene, tokens: agent_tok.Agen
   fut = slice(CURRENT_INDEX + 1, CURRENT_INDEX + 1 + NUM_FUTURE)
   raw_p = scene.agent_xyz[:, fut, :2].astype(jnp.float32).reshape(A, NUM_DECISIONS, SHIFT, 2)
   raw_h = agent_tok.wrap_angle(scene.agent_heading[:, fut].astype(jnp.float32)).reshape(A, NUM_DECISIONS, SHIFT)
-  raw_v = (scene.agent_valid[:, fut] & scene.agent_mask[:, None]).reshape(A, NUM_DECISIONS, SHIFT)
   per_t = lambda a: jnp.moveaxis(a[:, h:], 1, 0)  # [A, 18, ...] -> [16, A, ...]
   xs = (per_t(tokens.idx), per_t(tokens.valid), per_t(tokens.gt_pos_raw), per_t(tokens.gt_head_raw),
-        per_t(tokens.gt_valid_raw), jnp.moveaxis(raw_p, 1, 0), jnp.moveaxis(raw_h, 1, 0), jnp.moveaxis(raw_v, 1, 0))
+        per_t(tokens.gt_valid_raw), jnp.moveaxis(raw_p, 1, 0), jnp.moveaxis(raw_h, 1, 0))
 
   def body(carry, x):
     p, hd = carry
-    idx, tok_ok, gp, gh, gv, rp, rh, rv = x
+    idx, tok_ok, gp, gh, gv, rp, rh = x
     ok = sim & tok_ok
     idx = jnp.where(ok, idx, 0)
     p6, h6 = agent_tok.token_poses(table, atype, idx, p, hd)  # [A, 6, 2], [A, 6]
-    fill_p, fill_h = _hold_invalid(rp, rh, rv, p, hd)
     anchor = sim & ~ok
-    sub_p = jnp.where(ok[:, None, None], p6[:, 1:], jnp.where(anchor[:, None, None], fill_p, p[:, None]))
-    sub_h = jnp.where(ok[:, None], h6[:, 1:], jnp.where(anchor[:, None], fill_h, hd[:, None]))
-    # The token end: the tokenizer's re-anchor where the raw pose is valid, else the last 10 Hz pose.
-    end_p = jnp.where((anchor & gv)[:, None], gp, sub_p[:, -1])
-    end_h = jnp.where(anchor & gv, gh, sub_h[:, -1])
+    sub_p = jnp.where(ok[:, None, None], p6[:, 1:], jnp.where(anchor[:, None, None], rp, p[:, None]))
+    sub_h = jnp.where(ok[:, None], h6[:, 1:], jnp.where(anchor[:, None], rh, hd[:, None]))
+    # The token end: the tokenizer's re-anchor where the raw pose is valid, else the chain holds.
+    end_p = jnp.where(ok[:, None], p6[:, -1], jnp.where((anchor & gv)[:, None], gp, p))
+    end_h = jnp.where(ok, h6[:, -1], jnp.where(anchor & gv, gh, hd))
     return (end_p, end_h), LogReplay(idx=idx, valid=ok, pos=end_p, heading=end_h, sub_pos=sub_p, sub_heading=sub_h)
 
   _, ys = jax.lax.scan(body, (pos0, head0), xs)
