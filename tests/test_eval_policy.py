@@ -49,4 +49,4 @@ def test_eval_policy_writes_reuses_and_refuses(world, tmp_path, capsys):  # noqa
 
 def test_ship_policy_refuses_unknown_names(world, tmp_path):  # noqa: F811
   with pytest.raises(UserError, match="pretrained.NAMES"):
-    ship_policy.main(["--workdir", world["bc"], "--name", "not_a_shipped_name"])
+    ship_policy.main(["--workdir", world["bc"], "--name", "not_a_shipped_name", "--eval", str(tmp_path)])

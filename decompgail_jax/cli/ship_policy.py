@@ -1,13 +1,16 @@
 """bin/ship_policy: a BC workdir's checkpoint -> a params-only policy shipped in the package.
 
-  bin/ship_policy --workdir runs/bc_shipped --step best --name bc_nano_synthetic \\
-                  --eval runs/bc_shipped/closed_loop/step_2000.json --command "bin/train_bc ..."
+  bin/ship_policy --workdir runs/bc_shipped --step 1200 --name bc_nano_synthetic \\
+                  --eval runs/bc_shipped/closed_loop32 --curve runs/bc_shipped/closed_loop8 \\
+                  --command "bin/train_bc ..." --train-seconds 4900
 
 Writes `decompgail_jax/assets/<name>/`: `checkpoints/<step>/` (Orbax: state = {"params"}, the
-run's config with the vocabulary named as the packaged file, meta with its hash), `eval.json`
-(the closed-loop evaluation given) and `card.json` (vocabulary hash, code commit, command,
-training time, parameter count, and the loss on a fixed validation batch that
-tests/test_pretrained.py recomputes). MODEL_CARD.md is written by hand from these.
+run's config with the vocabulary named as the packaged file, meta with its hash), `card.json`
+(vocabulary hash, code commit, command, training time, parameter count, and the loss on a fixed
+validation batch that tests/test_pretrained.py recomputes), `eval.json` (the closed-loop
+evaluation of the shipped step and of the baselines, from a bin/eval_policy folder),
+`learning_curve.{json,png}` (the training log's loss / accuracy and the closed-loop evaluations of
+the checkpoints in the --curve folder) and `MODEL_CARD.md`, all from these.
 """
 from __future__ import annotations
 
@@ -49,6 +52,86 @@ def check_loss(config, params) -> dict:
   return {"loss": float(m["loss"]), "accuracy": float(m["accuracy"]), "num_tokens": int(m["num_tokens"])}
 
 
+LABELS = {"log_replay": "Log replay", "tokenized_log": "Tokenized log", "stand_still": "Stand-still",
+          "constant_velocity": "Constant velocity"}
+ROWS = (("realism_meta_metric", "Metametric"), ("min_ade", "minADE (m)"), ("simulated_collision_rate", "collision rate"),
+        ("simulated_offroad_rate", "offroad rate"), ("kinematic_metrics", "kinematic"),
+        ("interactive_metrics", "interactive"), ("map_based_metrics", "map-based"))
+
+
+def read_evals(folder: str) -> dict:
+  """{"steps": {step: evaluation}, "baselines": {kind: evaluation}} of a bin/eval_policy folder."""
+  from decompgail_jax.errors import UserError
+  if not os.path.isdir(folder):
+    raise FileNotFoundError(f"{folder}: not a bin/eval_policy output folder")
+  out = {"steps": {}, "baselines": {}}
+  for name in sorted(os.listdir(folder)):
+    if not name.endswith(".json"):
+      continue
+    with open(os.path.join(folder, name)) as f:
+      res = json.load(f)
+    if name.startswith("step_"):
+      out["steps"][int(name[5:-5])] = res
+    elif name.startswith("baseline_"):
+      out["baselines"][name[9:-5]] = res
+  if not out["steps"]:
+    raise UserError(f"{folder}: no step_<N>.json (bin/eval_policy --out {folder})")
+  return out
+
+
+def _scenes(evals: dict) -> list[str]:
+  for res in list(evals["steps"].values()) + list(evals["baselines"].values()):
+    return list(res.get("demo", {}).get("scenario_ids", []))
+  return []
+
+
+def _table(rows: list[tuple[str, dict]]) -> str:
+  head = "| run | " + " | ".join(label for _, label in ROWS) + " |"
+  sep = "|---|" + "---:|" * len(ROWS)
+  body = ["| " + name + " | " + " | ".join(f"{b[k]:.4f}" for k, _ in ROWS) + " |" for name, b in rows]
+  return "\n".join([head, sep] + body)
+
+
+def model_card(card: dict, evals: dict, curve: dict, records: list[dict]) -> str:
+  """MODEL_CARD.md from the card, the shipped step's evaluation (with baselines) and the curve."""
+  step = card["step"]
+  n_scenes = len(_scenes(evals))
+  ev = evals["steps"][step]["demo"]
+  rows = [(LABELS[k], v["buckets"]) for k, v in sorted(evals["baselines"].items(), key=lambda kv: list(LABELS).index(kv[0]))]
+  rows.append((f"**{card['name']}** (update {step})", evals["steps"][step]["buckets"]))
+  crow = [(f"update {s}", v["buckets"]) for s, v in sorted(curve["steps"].items())]
+  vals = [r for r in records if "val_loss" in r]
+  m = card["model"]
+  lines = [
+      f"# {card['name']}", "",
+      f"SMART-{m['name']} ({card['params']:,} parameters) BC-pretrained on the synthetic WOMD world "
+      "(teacher forcing, label smoothing 0.1). Restore it by name: `checkpointing.restore_params"
+      f"(\"{card['name']}\")`, `bin/rollout --checkpoint {card['name']}`, `bin/train_gail --init {card['name']}`.", "",
+      "| field | value |", "|---|---|",
+      f"| update | {step} |", f"| vocabulary | `{card['vocab_path']}`, hash `{card['vocab_hash']}` |",
+      f"| code commit | `{card['commit'] or 'unknown'}` |", f"| command | `{card['command']}` |",
+      f"| training time | {card['train_seconds'] / 60:.0f} min on 2 CPU cores |" if card.get("train_seconds") else
+      "| training time | not recorded |",
+      f"| model | hidden {m['hidden_dim']}, {m['num_heads']}x{m['head_dim']} heads, {m['num_map_layers']} map / "
+      f"{m['num_agent_layers']} agent layers, radii {m['pl2pl_radius']:g} / {m['pl2a_radius']:g} / {m['a2a_radius']:g} m, "
+      f"K {m['k_map_map']} / {m['k_map_agent']} / {m['k_agent_agent']} |",
+      f"| validation loss / accuracy | {card['val_metrics'].get('val_loss', float('nan')):.4f} / "
+      f"{card['val_metrics'].get('val_accuracy', float('nan')):.4f} |" if card.get("val_metrics") else "| validation | none |",
+      f"| check batch (tests/test_pretrained.py) | loss {card['check_batch']['loss']:.6f} on synthetic val scenes "
+      f"{card['check_batch']['indices']} (seed {card['check_batch']['seed']}) |", "",
+      f"## Closed loop: {n_scenes} validation scenes x {ev['num_rollouts']} rollouts (JAX WOSAC 2025; "
+      f"sampler top-{ev['top_k']}, temperature {ev['temperature']:g}, seed {ev['seed']})", "",
+      _table(rows), "", "`eval.json` holds these evaluations in full.", "",
+  ]
+  if crow:
+    lines += [f"## Learning curve ({len(_scenes(curve))} validation scenes per point)", "",
+              "![learning curve](learning_curve.png)", "", _table(crow), ""]
+  if vals:
+    lines += ["Validation (teacher forcing): " + ", ".join(f"update {r['step']}: loss {r['val_loss']:.3f}, accuracy "
+                                                             f"{r['val_accuracy']:.3f}" for r in vals), ""]
+  return "\n".join(lines)
+
+
 def _commit() -> str:
   try:
     return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
@@ -61,7 +144,8 @@ def main(argv) -> int:
   p.add_argument("--workdir", required=True, help="the bin/train_bc workdir")
   p.add_argument("--step", default="best", help="best (default), latest or an integer")
   p.add_argument("--name", required=True, help="the shipped name (decompgail_jax.pretrained.NAMES)")
-  p.add_argument("--eval", default=None, help="its closed-loop evaluation JSON (bin/eval_policy)")
+  p.add_argument("--eval", required=True, help="bin/eval_policy folder with the shipped step's JSON (and baselines)")
+  p.add_argument("--curve", default=None, help="bin/eval_policy folder of several steps (the learning curve)")
   p.add_argument("--command", default="", help="the training command, for the card")
   p.add_argument("--train-seconds", type=float, default=None, help="wall time of the training, for the card")
   a = p.parse_args(argv)
@@ -99,11 +183,23 @@ def main(argv) -> int:
           "val_metrics": metrics, "check_batch": {**CHECK_SCENES, **check_loss(config, params)}}
   with open(os.path.join(tmp, "card.json"), "w") as f:
     json.dump(card, f, indent=1, sort_keys=True)
-  if a.eval:
-    shutil.copyfile(a.eval, os.path.join(tmp, "eval.json"))
-  keep = [n for n in ("MODEL_CARD.md", "learning_curve.png", "learning_curve.json") if os.path.isfile(os.path.join(out, n))]
-  for n in keep:
-    shutil.copyfile(os.path.join(out, n), os.path.join(tmp, n))
+  evals = read_evals(a.eval)
+  if step not in evals["steps"]:
+    raise UserError(f"{a.eval}: no step_{step}.json (run bin/eval_policy --steps {step} --out {a.eval})")
+  with open(os.path.join(tmp, "eval.json"), "w") as f:
+    json.dump({"step": evals["steps"][step], "baselines": evals["baselines"]}, f, indent=1, sort_keys=True)
+  curve = read_evals(a.curve) if a.curve else {"steps": {}, "baselines": {}}
+  from decompgail_jax.viz.figures import read_jsonl
+  from decompgail_jax.viz.learning_curve import learning_curve_figure
+  records = read_jsonl(os.path.join(workdir, "metrics.jsonl"))
+  buckets = lambda d: {k: v["buckets"] for k, v in d.items()}
+  learning_curve_figure(records, buckets(curve["steps"]), os.path.join(tmp, "learning_curve.png"),
+                        baselines={LABELS[k]: v for k, v in buckets(curve["baselines"]).items()})
+  with open(os.path.join(tmp, "learning_curve.json"), "w") as f:
+    json.dump({"log": records, "closed_loop": buckets(curve["steps"]), "baselines": buckets(curve["baselines"]),
+               "scenes": _scenes(curve)}, f, indent=1, sort_keys=True)
+  with open(os.path.join(tmp, "MODEL_CARD.md"), "w") as f:
+    f.write(model_card(card, evals, curve, records))
   shutil.rmtree(out, ignore_errors=True)
   os.replace(tmp, out)
   print(f"shipped {workdir} step {step} -> {out} (check-batch loss {card['check_batch']['loss']:.6f})")
