@@ -148,6 +148,7 @@ def main(argv) -> int:
   p.add_argument("--curve", default=None, help="bin/eval_policy folder of several steps (the learning curve)")
   p.add_argument("--command", default="", help="the training command, for the card")
   p.add_argument("--train-seconds", type=float, default=None, help="wall time of the training, for the card")
+  p.add_argument("--commit", default=None, help="the code commit the training ran (default: the checkout's HEAD)")
   a = p.parse_args(argv)
   import ml_collections
 
@@ -178,7 +179,7 @@ def main(argv) -> int:
   ckpt.save(step, {"params": params}, metrics=metrics)
   ckpt.close()
   card = {"name": a.name, "step": int(step), "vocab_hash": vocab.content_hash, "vocab_path": config.tokens.vocab_path,
-          "commit": _commit(), "command": a.command, "train_seconds": a.train_seconds,
+          "commit": a.commit or _commit(), "command": a.command, "train_seconds": a.train_seconds,
           "params": checkpointing.count_params(params), "model": config.model.to_dict(),
           "val_metrics": metrics, "check_batch": {**CHECK_SCENES, **check_loss(config, params)}}
   with open(os.path.join(tmp, "card.json"), "w") as f:
