@@ -9,7 +9,6 @@ import pytest
 
 from decompgail_jax import pretrained
 from decompgail_jax.cli import ship_policy
-from decompgail_jax.errors import UserError
 from decompgail_jax.train import checkpointing
 from decompgail_jax.train.smart_task import load_vocabulary
 
@@ -27,7 +26,7 @@ def test_names_resolve_and_unknown_names_fail():
   assert checkpointing.resolve_checkpoint("runs/some_workdir") == "runs/some_workdir"
   with pytest.raises(ValueError, match="unknown shipped policy"):
     pretrained.path("bc_nonexistent")
-  with pytest.raises(UserError):
+  with pytest.raises(FileNotFoundError, match="checkpoint directory not found"):  # a one-line CLI error
     checkpointing.restore_params("bc_nonexistent_folder_or_name")
 
 
