@@ -159,7 +159,7 @@ def main(argv) -> int:
 
   if a.name not in pretrained.NAMES:
     raise UserError(f"--name {a.name!r}: add it to decompgail_jax.pretrained.NAMES first")
-  workdir, step = checkpointing._resolve(a.workdir, int(a.step) if a.step.isdigit() else a.step)
+  workdir, step = checkpointing.resolve_step(a.workdir, int(a.step) if a.step.isdigit() else a.step)
   config = ml_collections.ConfigDict(checkpointing.read_checkpoint_config(workdir, step))
   vocab = load_vocabulary(config.tokens)
   params = checkpointing.restore_params(workdir, step, vocab_hash=vocab.content_hash)

@@ -101,11 +101,8 @@ def prepare_scene(policy_params, model: SmartPolicy, table: agent_tok.VocabTable
 # ------------------------------------------------------------------------------------------------
 # Discriminator.
 
-def _apply(disc, params, mf: MapFeatures, inp: AgentInputs, x=None, limit=None) -> DiscOutput:
-  v = {"params": params}
-  if x is None:
-    return disc.apply(v, mf, inp, limit)
-  return disc.apply(v, mf, inp, x, limit, method="score")
+def _apply(disc, params, mf: MapFeatures, inp: AgentInputs, limit=None) -> DiscOutput:
+  return disc.apply({"params": params}, mf, inp, limit)
 
 
 def _stack(expert, policy):
@@ -113,22 +110,14 @@ def _stack(expert, policy):
   return jax.tree.map(lambda e, p: jnp.concatenate([e[:, None], p], 1), expert, policy)
 
 
-def disc_outputs(disc, params, data: SceneData, x_expert=None, x_policy=None, limit=None
-                 ) -> tuple[DiscOutput, DiscOutput]:
-  """Full-sequence outputs: expert [S, A, T, ...], policy [S, R, A, T, ...] (optional node inputs x;
-  limit: the runtime neighbour cap of `discriminator.pair_graph`).
+def disc_outputs(disc, params, data: SceneData, limit=None) -> tuple[DiscOutput, DiscOutput]:
+  """Full-sequence outputs: expert [S, A, T, ...], policy [S, R, A, T, ...] (limit: the runtime
+  neighbour cap of `discriminator.pair_graph`).
 
   Both go through ONE vmapped call (the expert sequence stacked in front of the rollouts), so the
   discriminator is traced, differentiated and compiled once."""
   inp = _stack(data.expert, data.policy)
-  x = None if x_expert is None else _stack(x_expert, x_policy)
-
-  def scene(mf, seqs, xs):
-    if xs is None:
-      return jax.vmap(lambda i: _apply(disc, params, mf, i, None, limit))(seqs)
-    return jax.vmap(lambda i, xx: _apply(disc, params, mf, i, xx, limit))(seqs, xs)
-
-  out = jax.vmap(scene)(data.map_feats, inp, x)
+  out = jax.vmap(lambda mf, seqs: jax.vmap(lambda i: _apply(disc, params, mf, i, limit))(seqs))(data.map_feats, inp)
   return jax.tree.map(lambda a: a[:, 0], out), jax.tree.map(lambda a: a[:, 1:], out)
 
 
@@ -216,7 +205,7 @@ def gradient_penalty(disc, params, data: SceneData, cfg: GailLossConfig, key, li
 
   def d_fn(rows):  # [S R' A T, F] -> step logits [S R' A T]
     inp = with_continuous_inputs(seqs, rows.reshape(shape))
-    out = jax.vmap(lambda mf, ss: jax.vmap(lambda i: _apply(disc, params, mf, i, None, limit))(ss))(
+    out = jax.vmap(lambda mf, ss: jax.vmap(lambda i: _apply(disc, params, mf, i, limit))(ss))(
         data.map_feats, inp)
     return step_logit(out, valid, cfg).reshape(-1)
 

@@ -221,6 +221,11 @@ def list_steps(checkpoint_dir: str | os.PathLike) -> tuple[list[int], int | None
     ckpt.close()
 
 
+def resolve_step(checkpoint_dir: str | os.PathLike, step: int | str | None) -> tuple[str, int]:
+  """(workdir, step number) of a checkpoint folder or shipped name; step: an int, "latest" or "best"."""
+  return _resolve(checkpoint_dir, step)
+
+
 def _resolve(checkpoint_dir: str | os.PathLike, step: int | str | None) -> tuple[str, int]:
   """(`workdir` holding `checkpoints/`, step) from a workdir, a checkpoints dir, a step dir or a
   shipped policy's name."""
