@@ -209,35 +209,65 @@ def token_box_features(table: VocabTable, agent_type, idx):
 # ------------------------------------------------------------------------------------------------
 # Tokenization.
 
-def _tokenize_one(xy, head, valid, agent_type, table: VocabTable, num_steps: int, shift: int):
+@flax.struct.dataclass
+class TokenNoise:
+  """SMART's noisy tokenization (training only): each chain step samples among the `k` tokens whose
+  final box is nearest the logged one, with logits -distance / `temperature` (metres), instead of
+  taking the nearest. The chain then drifts off the log and the recovery targets (from the drifted
+  pose back to the log) teach the policy to correct its own errors, which teacher forcing alone
+  never shows it.
+
+  key: the scene's PRNG key (agent a, step k use fold_in(fold_in(key, a), k)).
+  k, temperature: static ints / floats (k = 1 is the plain argmin).
+  """
+  key: jax.Array
+  k: int = flax.struct.field(pytree_node=False, default=1)
+  temperature: float = flax.struct.field(pytree_node=False, default=1.0)
+
+
+def _pick(d, noise_key, k: int, temperature: float):
+  """The nearest token (noise_key None or k == 1), else a sample among the k nearest by -d / temperature."""
+  if noise_key is None or k <= 1:
+    return jnp.argmin(d).astype(jnp.int32)
+  neg, cand = jax.lax.top_k(-d, k)
+  j = jax.random.categorical(noise_key, neg / temperature)
+  return cand[j].astype(jnp.int32)
+
+
+def _tokenize_one(xy, head, valid, agent_type, table: VocabTable, num_steps: int, shift: int,
+                  noise_key=None, noise_k: int = 1, noise_temperature: float = 1.0):
   end_box = table.end_box[agent_type]  # [V, 4, 2]
   end_pose = table.traj[agent_type, :, -1]  # [V, 3]
   size = table.box_size[agent_type]
   steps = shift * (jnp.arange(num_steps) + 1)
   tv = valid[steps - shift] & valid[steps]
+  step_keys = None if noise_key is None else jax.vmap(lambda t: jax.random.fold_in(noise_key, t))(jnp.arange(num_steps))
 
   def body(carry, x):
     p, h = carry
-    gp, gh, v = x
+    gp, gh, v, sk = x
     rel = to_local(gp, p, h)
     tgt = box_corners(rel, wrap_angle(gh - h), size)
     d = mean_corner_dist(end_box, tgt[None])
-    i = jnp.argmin(d).astype(jnp.int32)
+    i = _pick(d, sk, noise_k, noise_temperature)
     np_ = to_global(end_pose[i, :2], p, h)
     nh = wrap_angle(h + end_pose[i, 2])
     p2 = jnp.where(v, np_, gp)
     h2 = jnp.where(v, nh, gh)
     return (p2, h2), (jnp.where(v, i, 0), jnp.where(v, p2, 0.0), jnp.where(v, h2, 0.0), jnp.where(v, d[i], 0.0))
 
-  _, (idx, pos, hd, err) = jax.lax.scan(body, (xy[0], head[0]), (xy[steps], head[steps], tv))
+  _, (idx, pos, hd, err) = jax.lax.scan(body, (xy[0], head[0]), (xy[steps], head[steps], tv, step_keys))
   return idx, pos, hd, tv, err
 
 
 def tokenize_agents(xy, heading, valid, vel, agent_type, table: VocabTable, heading_threshold: float = 1.5,
-                    num_steps: int = NUM_TOKEN_STEPS, shift: int = SHIFT, current: int = 10) -> AgentTokens:
+                    num_steps: int = NUM_TOKEN_STEPS, shift: int = SHIFT, current: int = 10,
+                    noise: TokenNoise | None = None) -> AgentTokens:
   """Tokenizes logged agents: heading cleaning, back-extrapolation, then chain matching.
 
   xy [A, 91, 2], heading [A, 91], valid [A, 91] (False for padding), vel [A, 91, 2], agent_type [A].
+  With `noise` the chain is SMART's noisy one (`TokenNoise`); `corner_err` is then the sampled
+  token's distance.
   """
   xy = xy.astype(jnp.float32)
   heading = clean_heading_batch(heading.astype(jnp.float32), valid, heading_threshold)
@@ -245,8 +275,13 @@ def tokenize_agents(xy, heading, valid, vel, agent_type, table: VocabTable, head
   gt_pos_raw, gt_head_raw, gt_valid_raw = xy[:, steps], wrap_angle(heading[:, steps]), valid[:, steps]
   xy_e, head_e, valid_e = jax.vmap(lambda a, b, c, d: extrapolate_back(a, b, c, d, shift, current))(
       xy, heading, valid, vel.astype(jnp.float32))
-  idx, pos, hd, tv, err = jax.vmap(lambda a, b, c, t: _tokenize_one(a, b, c, t, table, num_steps, shift))(
-      xy_e, head_e, valid_e, agent_type)
+  if noise is None or noise.k <= 1:
+    idx, pos, hd, tv, err = jax.vmap(lambda a, b, c, t: _tokenize_one(a, b, c, t, table, num_steps, shift))(
+        xy_e, head_e, valid_e, agent_type)
+  else:
+    keys = jax.vmap(lambda a: jax.random.fold_in(noise.key, a))(jnp.arange(xy.shape[0]))
+    idx, pos, hd, tv, err = jax.vmap(lambda a, b, c, t, k: _tokenize_one(
+        a, b, c, t, table, num_steps, shift, k, noise.k, noise.temperature))(xy_e, head_e, valid_e, agent_type, keys)
   return AgentTokens(idx=idx, pos=pos, heading=hd, valid=tv, gt_pos_raw=gt_pos_raw, gt_head_raw=gt_head_raw,
                      gt_valid_raw=gt_valid_raw, corner_err=err, agent_type=agent_type.astype(jnp.int32))
 
@@ -279,14 +314,16 @@ def fill_gaps(xy, heading, vel, valid):
           valid | inside)
 
 
-def tokenize_scene(scene, table: VocabTable, heading_threshold: float = 1.5) -> AgentTokens:
+def tokenize_scene(scene, table: VocabTable, heading_threshold: float = 1.5,
+                   noise: TokenNoise | None = None) -> AgentTokens:
   """`tokenize_agents` on a `Scene` (unbatched; vmap over scenes) after `fill_gaps`. Padding agents
-  get no valid token."""
+  get no valid token; `noise` (training only) makes the chain SMART's noisy one."""
   valid = scene.agent_valid & scene.agent_mask[:, None]
   xy, heading, vel, valid = fill_gaps(scene.agent_xyz[..., :2].astype(jnp.float32),
                                       scene.agent_heading.astype(jnp.float32),
                                       scene.agent_vel.astype(jnp.float32), valid)
-  return tokenize_agents(xy, heading, valid, vel, jnp.clip(scene.agent_type, 0, 2), table, heading_threshold)
+  return tokenize_agents(xy, heading, valid, vel, jnp.clip(scene.agent_type, 0, 2), table, heading_threshold,
+                         noise=noise)
 
 
 def recovery_targets(table: VocabTable, agent_type, pos, heading, valid, gt_pos_raw, gt_head_raw, gt_valid_raw,

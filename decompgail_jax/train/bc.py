@@ -65,6 +65,10 @@ def default_train_config() -> ml_collections.ConfigDict:
       tensorboard=True,
       fast_compile=False,       # XLA backend optimisation level 0: about half the CPU compile time, slower steps
       dropout_prng="rbg",       # dropout masks' PRNG: rbg (XLA's bit generator) or threefry (smart_task.dropout_key)
+      token_noise_k=1,          # SMART's noisy tokenization: sample among the k nearest tokens (1: off)
+      token_noise_temperature=0.2,  # ... with logits -box distance (m) / temperature
+      init_checkpoint="",       # warm start: params of this workdir or shipped name (fresh optimizer and schedule)
+      init_step=-1,             # ... at this step (-1: the latest)
   ))
 
 
@@ -240,6 +244,26 @@ def _window_means(window: list[dict]) -> dict[str, float]:
   return out
 
 
+def _warm_start(cfg: ml_collections.ConfigDict, task: BCTask, tx: optax.GradientTransformation, key: jax.Array,
+                abstract: state_lib.TrainState) -> state_lib.TrainState:
+  """A fresh state (step 0, new optimizer, same loop key as a cold start) around the params of
+  `train.init_checkpoint`; the vocabulary must match and the params tree must be this model's."""
+  from decompgail_jax import pretrained
+  init = pretrained.resolve(str(cfg.init_checkpoint))
+  step = int(cfg.get("init_step", -1))
+  step = "latest" if step < 0 else step
+  params = checkpointing.restore_params(init, step, vocab_hash=task.vocab_hash)
+  want = jax.tree.map(lambda a: (tuple(a.shape), jnp.dtype(a.dtype)), abstract.params)
+  got = jax.tree.map(lambda a: (tuple(a.shape), jnp.dtype(a.dtype)), params)
+  if jax.tree.structure(want) != jax.tree.structure(got) or jax.tree.leaves(want) != jax.tree.leaves(got):
+    raise UserError(f"config: train.init_checkpoint={cfg.init_checkpoint!r}: its params are not this model's "
+                    f"(another preset or vocabulary size?)")
+  _, loop_key = jax.random.split(key)
+  params = jax.tree.map(lambda x, a: jax.device_put(np.asarray(x), a.sharding), params, abstract.params)
+  return jax.jit(lambda p, k: state_lib.state_from_params(p, tx, k),
+                 out_shardings=jax.tree.map(lambda a: a.sharding, abstract))(params, loop_key)
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: BCTask | None = None,
                        mesh: jax.sharding.Mesh | None = None, stop: StopSignals | None = None) -> TrainResult:
   """Trains (or resumes) BC in `workdir`: checkpoints, metrics.jsonl, tb/ and a progress bar."""
@@ -263,6 +287,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: BC
   if latest is not None:
     state = ckpt.restore(latest, abstract, vocab_hash=task.vocab_hash)
     _log.info("resumed from %s/%d", ckpt.directory, latest)
+  elif cfg.get("init_checkpoint"):
+    state = _warm_start(cfg, task, tx, key, abstract)
+    _log.info("initialised from %s (step %s)", cfg.init_checkpoint, cfg.get("init_step", -1))
   else:
     state = state_lib.create_train_state(task.init_params, tx, key, mesh, host_init=task.host_init)
   micro = int(jax.device_get(state.step))

@@ -89,9 +89,13 @@ def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
   tcfg = config.train
   max_train_agents = int(tcfg.get("train_max_agents", 32))
   dropout_prng = check_dropout_prng(str(tcfg.get("dropout_prng", "rbg")))  # here, not inside the first step
+  noise_k, noise_temp = int(tcfg.get("token_noise_k", 1)), float(tcfg.get("token_noise_temperature", 0.2))
+  if noise_k < 1 or noise_k > vocab.size or not noise_temp > 0:
+    raise UserError(f"config: train.token_noise_k={noise_k} must be in 1..{vocab.size} and "
+                    f"train.token_noise_temperature={noise_temp} > 0")
 
-  def scene_inputs(scene):
-    tokens = agent_tok.tokenize_scene(scene, table, heading_threshold)
+  def scene_inputs(scene, noise=None):
+    tokens = agent_tok.tokenize_scene(scene, table, heading_threshold, noise=noise)
     return tokens, map_tok.map_tokens(scene), agent_inputs(tokens, table, scene.agent_shape)
 
   def init_params(key: jax.Array) -> Any:
@@ -101,11 +105,14 @@ def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
 
   def predict_scene(params, scene, scene_ok, key):
     train = key is not None
+    noise = None
     if train:
       mask_key, drop_key = jax.random.split(key)
       valid, trained = train_mask(scene, mask_key, max_train_agents)
       scene = scene.replace(agent_valid=valid)
-    tokens, mt, inp = scene_inputs(scene)
+      if noise_k > 1:  # fold_in, not a third split: runs without noise keep their exact keys
+        noise = agent_tok.TokenNoise(jax.random.fold_in(key, 3), noise_k, noise_temp)
+    tokens, mt, inp = scene_inputs(scene, noise)
     out = model.apply({"params": params}, mt, inp, deterministic=not train,
                       rngs={"dropout": dropout_key(drop_key, dropout_prng)} if train else {})
     target, mask = agent_tok.recovery_targets(table, tokens.agent_type, tokens.pos, tokens.heading, tokens.valid,
