@@ -1,0 +1,137 @@
+"""bin/study: the plan's order, the claims' margins, the report from committed results, and (slow) one
+real fine-tune of the smoke study into a tmp git repository, committed and then skipped on rerun."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from decompgail_jax.configlib import load_config
+from decompgail_jax.errors import UserError
+from decompgail_jax.study import report, runner
+from decompgail_jax.viz.tables import parse_markdown_table
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _cfg(*overrides):
+  return load_config(os.path.join(ROOT, "configs/study.py"), list(overrides))
+
+
+def test_plan_main_seeds_first_then_ablations():
+  runs = runner.plan(_cfg())
+  assert len(runs) == 3 * 3 + 5
+  assert [(r.method, r.seed) for r in runs[:4]] == [("DecompGAIL", 0), ("PS-GAIL (5)", 0), ("PS-GAIL (all)", 0),
+                                                    ("DecompGAIL", 1)]
+  assert all(not r.ablation for r in runs[:9]) and all(r.ablation for r in runs[9:])
+  assert len({r.slug for r in runs}) == len(runs)
+  assert runs[9].spec == "configs/decompgail.py:no_scene" and runs[9].slug == "w_o_scene_seed0"
+  with pytest.raises(UserError, match="not in methods"):
+    runner.plan(_cfg("main_methods=['DecompGAIL', 'GAIL']"))
+
+
+def _ev(meta, coll=0.7, minade=2.0):
+  return {"buckets": {"realism_meta_metric": meta, "kinematic_metrics": 0.6, "interactive_metrics": 0.6,
+                      "map_based_metrics": 0.7, "min_ade": minade},
+          "aggregate": {"collision_indication_likelihood": coll, "offroad_indication_likelihood": 0.7}}
+
+
+def test_compare_margin_is_twice_the_larger_spread():
+  a, b = [_ev(0.80), _ev(0.82), _ev(0.84)], [_ev(0.70), _ev(0.70)]
+  assert "supported" in report.compare("a > b", a, b) and "NOT" not in report.compare("a > b", a, b)
+  # spread of a: std(0.80, 0.82, 0.84) = 0.0163 -> margin 0.0327; a gap of 0.02 is within it
+  line = report.compare("a > b", a, [_ev(0.80)])
+  assert "not distinguishable" in line and "margin 0.0327" in line
+  assert "NOT supported" in report.compare("b > a", b, a)
+  # one run each side: no spread, the floor (demo.report.MIN_GAP) decides, and the line says so
+  assert "one run each side" in report.compare("x", [_ev(0.71)], [_ev(0.70)])
+  assert "collision likelihood 0.9000" in report.compare("c", [_ev(0.7, coll=0.9)], [_ev(0.7, coll=0.6)],
+                                                        report.COLLISION, "collision likelihood")
+
+
+def _write_results(out, methods):
+  def dump(path, obj):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as f:
+      json.dump(obj, f)
+  for kind, m in (("log_replay", 0.90), ("stand_still", 0.77)):
+    dump(os.path.join(out, "baselines", f"{kind}.json"), _ev(m))
+  for s, m in ((17, 0.740), (18, 0.742), (19, 0.738)):
+    dump(os.path.join(out, "runs", "bc", f"eval_seed{s}.json"), _ev(m, coll=0.80))
+  for method, seeds in methods.items():
+    for seed, meta in seeds.items():
+      d = os.path.join(out, "runs", f"{runner.Run(method, seed, '', False).slug}")
+      dump(os.path.join(d, "eval.json"), _ev(meta, coll=meta))
+      dump(os.path.join(d, "run.json"), {"method": method, "seed": seed})
+      with open(os.path.join(d, "metrics.jsonl"), "w") as f:
+        for it in range(1, 11):
+          rec = {"step": it, "disc/policy_score_mean": 0.4, "disc/policy_score_std": 0.1 if method == "DecompGAIL" else 0.3}
+          if it % 5 == 0:
+            rec.update({"eval/realism_meta_metric": meta - 0.01 / it, "eval/metametric": meta - 0.01 / it,
+                        "eval/simulated_collision_rate": 0.1})
+          f.write(json.dumps(rec) + "\n")
+
+
+def test_report_tables_claims_and_figures(tmp_path):
+  out = str(tmp_path / "study")
+  _write_results(out, {"DecompGAIL": {0: 0.80, 1: 0.81, 2: 0.79}, "PS-GAIL (5)": {0: 0.745, 1: 0.75, 2: 0.74},
+                       "w/o social": {0: 0.797}})
+  cfg = _cfg(f"out_dir={out}")
+  paths = report.write_report(out, cfg, total_runs=14)
+  text = open(paths[0]).read()
+  rows = parse_markdown_table(text)
+  assert rows["BC (3 rollout seeds)"][0] == "0.7400 ± 0.0016"
+  assert rows["DecompGAIL (3 seeds)"][0] == "**0.8000 ± 0.0082**"
+  assert rows["w/o social (1 seed)"][0] == "0.7970"
+  assert "7 of 14 fine-tunes done" in text
+  claims = text[text.index("## What the numbers support"):]
+  line = lambda key: next(l for l in claims.splitlines() if key in l)
+  assert "supported" in line("DecompGAIL above BC on the meta-metric") and "gap +0.0600" in line("DecompGAIL above BC on the meta")
+  assert line("above PS-GAIL (5)").split(": ")[1] == "supported"
+  assert "not distinguishable" in line("above w/o social")  # 0.003 < 2 x 0.0082
+  assert line("spread than PS-GAIL (5)").split(": ")[1] == "supported"  # 0.1 vs 0.3, no seed spread
+  for p in paths[1:]:
+    with open(p, "rb") as f:
+      assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+  assert {os.path.basename(p) for p in paths[1:]} == {"curves.png", "stability.png"}
+  x, mu, sd = report._mean_curve([l for _, _, l in report.load_results(out)["runs"]["DecompGAIL"]],
+                                 "eval/realism_meta_metric")
+  np.testing.assert_allclose(x, [5, 10])
+  np.testing.assert_allclose(mu, [0.80 - 0.002, 0.80 - 0.001], atol=1e-9)
+
+
+@pytest.mark.slow
+def test_smoke_study_commits_each_run_and_resumes(tmp_path):
+  subprocess.run(["git", "init", "-q", str(tmp_path)], check=True)
+  for k, v in (("user.email", "t@t"), ("user.name", "t")):
+    subprocess.run(["git", "-C", str(tmp_path), "config", k, v], check=True)
+  args = ["--config", "configs/study.py:smoke", f"workdir={tmp_path / 'work'}", f"out_dir={tmp_path / 'docs'}",
+          f"data_root={tmp_path / 'syn'}", f"cache_root={tmp_path / 'cache'}", "main_methods=['DecompGAIL']",
+          "main_seeds=[0]", "ablations=[]", "--commit"]
+  env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+  env.update(JAX_PLATFORMS="cpu", DECOMPGAIL_PROG="study", PYTHONPATH=ROOT)
+  cmd = [sys.executable, "-m", "decompgail_jax.cli.study", *args]
+  first = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1500)
+  assert first.returncode == 0, first.stderr[-3000:]
+  docs = tmp_path / "docs"
+  run = docs / "runs" / "decompgail_seed0"
+  meta = json.loads((run / "run.json").read_text())
+  assert meta["method"] == "DecompGAIL" and meta["iterations"] == 2 and meta["train_s"] > 0
+  ev = json.loads((run / "eval.json").read_text())
+  assert ev["demo"]["top_k"] == 5 and len(ev["demo"]["scenario_ids"]) == 2
+  logged = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+  assert [r["step"] for r in logged if "eval/realism_meta_metric" in r] == [1, 2]
+  log = subprocess.run(["git", "-C", str(tmp_path), "log", "--format=%s"], capture_output=True, text=True).stdout
+  assert "study: DecompGAIL seed 0 (2 iterations) finished" in log and "study: baselines and BC evaluated" in log
+  tracked = subprocess.run(["git", "-C", str(tmp_path), "ls-files"], capture_output=True, text=True).stdout
+  assert "docs/runs/decompgail_seed0/eval.json" in tracked and "docs/README.md" in tracked
+  assert "docs/figures/reward.png" in tracked
+  assert "DecompGAIL (1 seed)" in (docs / "README.md").read_text()
+  # Rerun: nothing left to train; the run's files are untouched.
+  before = (run / "eval.json").read_bytes()
+  second = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+  assert second.returncode == 0, second.stderr[-3000:]
+  assert "1 of 1 runs done; 0 to go" in second.stderr
+  assert (run / "eval.json").read_bytes() == before
