@@ -1,11 +1,16 @@
 """The recipe of the shipped BC policy (`decompgail_jax/assets/bc_nano_synthetic/`): SMART-nano on
-6000 synthetic training scenes with the demo's scene sizes, so bin/demo's caches take it as is.
+6000 synthetic training scenes with the demo's scene sizes, so bin/demo's caches take it as is, in
+two stages: 1200 updates of plain teacher forcing, then 800 with SMART's noisy tokenization
+(`:ROOT,noise`: sample among the 16 nearest tokens, logits -distance / 0.2 m, warm-started from
+stage 1), which taught the policy to recover from its own drift (closed-loop meta-metric 0.685 ->
+0.751 on 32 validation scenes x 32 top-5 rollouts; offroad 0.349 -> 0.280).
 
   bin/make_synthetic --output data/synthetic_bc --split train --num-scenarios 6000 --seed 0 --shards 12 --max-tracks 32
   bin/make_synthetic --output data/synthetic_bc --split val --num-scenarios 32 --seed 0 --max-tracks 32
   bin/preprocess --input 'data/synthetic_bc/train.tfrecord*' --output data/cache_bc/training --split training --config configs/bc_shipped.py
   bin/preprocess --input 'data/synthetic_bc/val.tfrecord*' --output data/cache_bc/validation --split validation --config configs/bc_shipped.py
-  bin/train_bc --config configs/bc_shipped.py:data/cache_bc --workdir runs/bc_shipped
+  bin/train_bc --config configs/bc_shipped.py:data/cache_bc --workdir runs/bc_shipped                 # 84 min here
+  bin/train_bc --config configs/bc_shipped.py:data/cache_bc,noise --workdir runs/bc_noise            # 57 min here
 
 The validation split is the demo's (seed 0, 32 scenes); the training split's first 400 scenes are
 the demo's training split. Checkpoints every 200 updates are all kept (the learning curve's
@@ -22,7 +27,10 @@ from decompgail_jax.train.bc import default_train_config
 
 
 def get_config(arg=None):
-  root = arg or "data/cache_bc"
+  root, _, stage = (arg or "").partition(",")
+  root = root or "data/cache_bc"
+  if stage not in ("", "noise"):
+    raise ValueError(f"unknown bc_shipped stage {stage!r} (choose from noise)")
   c = ml_collections.ConfigDict()
   c.data = default_data_config()
   c.tokens = synthetic_tokens_config()
@@ -34,4 +42,7 @@ def get_config(arg=None):
   c.data.max_map_tokens = 512
   c.train.update(dict(global_batch=4, num_steps=1200, learning_rate=1e-3, warmup_steps=100, min_lr_ratio=0.01,
                       log_every=25, eval_every=200, eval_max_batches=8, checkpoint_every=200, keep=8, keep_best=1))
+  if stage == "noise":
+    c.train.update(dict(init_checkpoint="runs/bc_shipped", init_step=1200, token_noise_k=16, token_noise_temperature=0.2,
+                        num_steps=800, learning_rate=5e-4, warmup_steps=50))
   return c

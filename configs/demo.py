@@ -48,6 +48,7 @@ def get_config(arg=None):
   # Evaluation: scenes of the validation split and rollouts per scene (WOSAC: 32).
   c.eval_scenes = 2 if quick else 16
   c.num_rollouts = 32
+  c.top_k = 5  # the evaluation sampler: top-5 at temperature 1 (the shipped BC's, its MODEL_CARD says why)
   c.rollout_batch = 2  # scenes per rollout call
   # Rollout batches of an evaluation run this many at a time, in threads: one rollout program leaves
   # part of 2 CPU cores idle; 2 batches of 2 at once took 0.67 of the time of batches of 4 one after
@@ -78,7 +79,8 @@ def get_config(arg=None):
   c.gail_batch = 2 if quick else 4
   # Optimised XLA for the iteration: level 0 (gail.fast_compile) compiles its three stages somewhat
   # faster but makes every iteration slower, a net loss on 2 CPU cores after a few iterations.
-  c.gail_overrides = []
+  # Training rollouts sample as the evaluation does (PPO's log-probs are that top-k distribution's).
+  c.gail_overrides = ["rollout.distribution=top_k", f"rollout.top_k={c.top_k}", f"eval_rollout.top_k={c.top_k}"]
   # The discriminator's neighbour count applied at run time (disc.runtime_k): PS-GAIL (5) and PS-GAIL
   # (all) then share one compiled discriminator stage (one compile fewer; PS-GAIL (5) computes the
   # all-agents set, masked to its 5 nearest).

@@ -149,6 +149,7 @@ def main(argv) -> int:
   p.add_argument("--command", default="", help="the training command, for the card")
   p.add_argument("--train-seconds", type=float, default=None, help="wall time of the training, for the card")
   p.add_argument("--commit", default=None, help="the code commit the training ran (default: the checkout's HEAD)")
+  p.add_argument("--notes", default=None, help="a markdown file appended to MODEL_CARD.md (the recipe's story)")
   a = p.parse_args(argv)
   import ml_collections
 
@@ -201,6 +202,9 @@ def main(argv) -> int:
                "scenes": _scenes(curve)}, f, indent=1, sort_keys=True)
   with open(os.path.join(tmp, "MODEL_CARD.md"), "w") as f:
     f.write(model_card(card, evals, curve, records))
+    if a.notes:
+      with open(a.notes) as notes:
+        f.write("\n\n" + notes.read().strip() + "\n")
   shutil.rmtree(out, ignore_errors=True)
   os.replace(tmp, out)
   print(f"shipped {workdir} step {step} -> {out} (check-batch loss {card['check_batch']['loss']:.6f})")

@@ -170,7 +170,8 @@ def _on_device(tree):
   return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=dev), tree)
 
 
-def precompile_policy_rollouts(config, num_rollouts: int, batch: int, fast_compile: bool = False) -> float:
+def precompile_policy_rollouts(config, num_rollouts: int, batch: int, fast_compile: bool = False,
+                               top_k: int = 48) -> float:
   """Compiles `policy_rollouts`' program for a policy of `config` (a BC config: model, tokens,
   data) before any params exist; returns the seconds it took."""
   import jax
@@ -189,7 +190,7 @@ def precompile_policy_rollouts(config, num_rollouts: int, batch: int, fast_compi
   params = _on_device(param_shapes(model, mt, inp))
   sb = abstract_scene(config.data, batch)  # stack_scenes of `batch` cached scenes, as shapes
   keys = jax.eval_shape(lambda s: sim.scene_keys(jax.random.key(0), s), sb.scenario_index)
-  fn = _rollout_fn(model, RolloutConfig(num_rollouts=num_rollouts), bool(fast_compile))
+  fn = _rollout_fn(model, RolloutConfig(num_rollouts=num_rollouts, top_k=int(top_k)), bool(fast_compile))
   fn.trace(params, sb, keys, table).lower().compile()
   return time.perf_counter() - t0
 
@@ -231,7 +232,7 @@ def compile_ahead(cfg: ml_collections.ConfigDict, bc_cfg: ml_collections.ConfigD
   from decompgail_jax.train import gail
   bg = Background(workers=workers)
   bg.submit("policy rollouts", lambda: precompile_policy_rollouts(bc_cfg, int(cfg.num_rollouts), int(cfg.rollout_batch),
-                                                                  bool(cfg.fast_compile)))
+                                                                  bool(cfg.fast_compile), int(cfg.top_k)))
   for name, spec in cfg.methods.items():
     bg.submit(f"fine-tune {name}", lambda spec=spec: gail.precompile(gail_config(cfg, spec, seed), workers=1))
   return bg
