@@ -152,7 +152,7 @@ def test_cli_evaluate(world, tmp_path, capsys, adv_result):
   out = tmp_path / "o.json"
   assert cli.main(["--scenarios", world["path"], "--rollouts", world["npz"], "--json", str(out), "--batch-size", "2"]) == 0
   d = json.loads(out.read_text())
-  assert set(d) == {"scenarios", "aggregate", "buckets"}
+  assert set(d) == {"scenarios", "aggregate", "buckets", "num_rollouts"} and d["num_rollouts"] == 32
   _close(d["scenarios"]["syn-0"], adv_result["scenarios"]["syn-0"], atol=1e-7)
   # A scenario without rollouts is a one-line error naming it.
   lay = dict(S.adversarial(world["scs"][:1], 32))

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import argparse
+import glob
 import os
+import signal
 import sys
 import traceback
 from typing import Callable, Sequence
@@ -26,6 +28,50 @@ def preset_graphs() -> dict:
   return graphs(PRESETS)
 
 
+def no_files_error(pattern: str, what: str = "file") -> Exception:
+  """The one-line error for a path or glob that names no file; a folder gets the hint to use 'DIR/*'."""
+  if os.path.isdir(pattern):
+    d = pattern.rstrip("/") or "/"
+    return UserError(f"{pattern}: is a folder, not a {what}; give its files, e.g. '{d}/*' (quoted)")
+  hits = glob.glob(os.path.expanduser(pattern))
+  if hits and all(os.path.isdir(h) for h in hits):
+    return UserError(f"{pattern}: matches only folders, not a {what}; give their files, e.g. "
+                     f"'{pattern.rstrip('/')}/*' (quoted)")
+  return FileNotFoundError(f"{pattern}: no {what} matches")
+
+
+def check_float_rollouts(rollouts, source: str, keys=("x", "y", "z", "heading")) -> None:
+  """Coordinates stored as integers lost their fractions somewhere (a cast, a bad writer): refused,
+  naming the file and the field, instead of being scored or submitted as if they were exact."""
+  import numpy as np
+  for k in keys:
+    if k in rollouts and not np.issubdtype(np.asarray(rollouts[k]).dtype, np.floating):
+      raise UserError(f"{source}: field {k} has dtype {np.asarray(rollouts[k]).dtype}, want floating-point "
+                      "coordinates (metres / radians)")
+
+
+def _stdout_reader_gone() -> bool:
+  """Whether stdout is a pipe (or socket) whose reader has closed it (poll reports an error on it)."""
+  try:
+    import select
+    poll = select.poll()
+    poll.register(sys.stdout.fileno(), select.POLLOUT)
+    return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in poll.poll(0))
+  except (OSError, ValueError, AttributeError):
+    return False
+
+
+def _quiet_broken_pipe() -> None:
+  # The reader went away (`| head -1`): stop quietly like a shell tool. Point stdout at /dev/null so
+  # the interpreter's last flush of the buffered output cannot raise again.
+  try:
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+  except (OSError, ValueError):
+    pass
+  sys.exit(128 + signal.SIGPIPE)
+
+
 def setup_logging() -> None:
   """INFO messages of the library on stderr; the chatty absl / jax / orbax loggers at WARNING."""
   import logging
@@ -41,6 +87,12 @@ def run(main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] 
   prog = os.environ.get("DECOMPGAIL_PROG") or sys.argv[0].rsplit("/", 1)[-1].removesuffix(".py")
   try:
     rc = main(argv)
+    if sys.stdout is not None:
+      sys.stdout.flush()  # output to a pipe is buffered: a reader that went away shows up here
+  except BrokenPipeError:
+    if not _stdout_reader_gone():
+      raise  # another pipe (a worker's) broke: a real error, not `| head`
+    _quiet_broken_pipe()
   except KeyboardInterrupt:
     print(f"{prog}: interrupted", file=sys.stderr)
     sys.exit(130)

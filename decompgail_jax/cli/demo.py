@@ -31,7 +31,6 @@ def main(argv) -> int:
   p.add_argument("overrides", nargs="*", help="config overrides key=value")
   a = p.parse_args(argv)
   from decompgail_jax.configlib import load_config
-  from decompgail_jax.demo import pipeline as pl
   from decompgail_jax.errors import UserError
 
   cfg = load_config(f"{a.config}:quick" if a.quick else a.config, a.overrides)
@@ -45,6 +44,16 @@ def main(argv) -> int:
     if a.retrain_bc:
       cfg.bc_init = ""
     cfg.lock()
+  from decompgail_jax.train import workdir_lock
+  # One bin/demo per workdir; its BC and fine-tunes lock their own subfolders on top.
+  with workdir_lock.locked(cfg.workdir):
+    return _run(argv, cfg, seeds)
+
+
+def _run(argv, cfg, seeds) -> int:
+  from decompgail_jax.demo import pipeline as pl
+  from decompgail_jax.errors import UserError
+
   timings = {}
   t_all = time.time()
 
@@ -87,7 +96,8 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
 
   def cached_eval(name, make_rollouts, source=None):
     # Reused only if it scored the same scenes, rollout count and training length (else stale).
-    key = {"scenario_ids": list(ids), "num_rollouts": int(cfg.num_rollouts), "seed": int(cfg.seed), "source": source}
+    key = {"scenario_ids": list(ids), "num_rollouts": int(cfg.num_rollouts), "seed": int(cfg.seed), "source": source,
+           "top_k": int(cfg.top_k)}
     path = os.path.join(eval_dir, f"{name}.json")
     if os.path.isfile(path):
       with open(path) as f:
@@ -127,8 +137,10 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
       wait("policy rollouts")
       model = SmartPolicy(ModelConfig.from_config(bc_cfg.model))
       table = agent_tok.vocab_table(load_vocabulary(bc_cfg.tokens))
+      from decompgail_jax.sim.config import RolloutConfig
+      rcfg = RolloutConfig(num_rollouts=int(cfg.num_rollouts), top_k=int(cfg.top_k))
       return pl.policy_rollouts(model, params_fn(), table, scenes, int(cfg.num_rollouts), int(cfg.seed) + 17,
-                                int(cfg.rollout_batch), fast_compile=bool(cfg.fast_compile),
+                                int(cfg.rollout_batch), rollout_cfg=rcfg, fast_compile=bool(cfg.fast_compile),
                                 threads=int(cfg.rollout_threads))
     return timed("evaluate", cached_eval, name, make, source)
 

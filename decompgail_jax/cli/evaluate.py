@@ -3,9 +3,10 @@
   bin/evaluate --scenarios 'data/validation/*.tfrecord*' --rollouts rollouts.npz --json out.json
   bin/evaluate --scenarios GLOB --rollouts submission.tar.gz --official --config 2025 --json out.json
 
-The JSON is {"scenarios": {id: {field: value}}, "aggregate": {...}, "buckets": {...}} with the field
-names of the official `SimAgentMetrics`; with --official the official numbers are under "official"
-and a side-by-side table with the largest absolute differences is printed.
+The JSON is {"scenarios": {id: {field: value}}, "aggregate": {...}, "buckets": {...}, "num_rollouts": R}
+with the field names of the official `SimAgentMetrics`; with --official the official numbers are under
+"official" and a side-by-side table with the largest absolute differences is printed. WOSAC scores
+exactly 32 rollouts per scenario (its likelihoods depend on R); other counts need --allow-rollouts R.
 """
 from __future__ import annotations
 
@@ -18,8 +19,10 @@ import time
 
 import numpy as np
 
-from decompgail_jax.cli.common import make_parser, run
+from decompgail_jax.cli.common import check_float_rollouts, make_parser, no_files_error, run
 from decompgail_jax.errors import UserError
+
+WOSAC_ROLLOUTS = 32  # the challenge's rollouts per scenario (submission.N_ROLLOUTS)
 
 
 def _write_json(path: str, obj) -> None:
@@ -76,9 +79,15 @@ def main(argv) -> int:
   p.add_argument("--json", required=True, help="output JSON path")
   p.add_argument("--batch-size", type=int, default=4)
   p.add_argument("--workers", type=int, default=2, help="official evaluator processes (--official)")
+  p.add_argument("--allow-rollouts", type=int, default=None, metavar="R",
+                 help=f"accept R rollouts per scenario instead of WOSAC's {WOSAC_ROLLOUTS} (not comparable to WOSAC scores)")
   a = p.parse_args(argv)
   if a.batch_size < 1:
     raise UserError(f"--batch-size: must be >= 1, got {a.batch_size}")
+  if a.allow_rollouts is not None and a.allow_rollouts < 1:
+    raise UserError(f"--allow-rollouts: must be >= 1, got {a.allow_rollouts}")
+  if os.path.isdir(a.json):
+    raise UserError(f"--json {a.json}: is a folder; give a file path, e.g. {os.path.join(a.json, 'metrics.json')}")
   from decompgail_jax.metrics import evaluate as ev
   from decompgail_jax.metrics import io as mio
   from decompgail_jax.metrics.config import load_config
@@ -87,8 +96,16 @@ def main(argv) -> int:
   paths = sorted(glob.glob(a.scenarios)) if any(c in a.scenarios for c in "*?[") else [a.scenarios]
   paths = [q for q in paths if os.path.isfile(q)]
   if not paths:
-    raise FileNotFoundError(f"{a.scenarios}: no scenario file matches")
+    raise no_files_error(a.scenarios, "scenario file")
   rollouts = mio.read_rollouts(a.rollouts)
+  check_float_rollouts(rollouts, a.rollouts)
+  num_rollouts = int(np.shape(rollouts["x"])[1])
+  want = WOSAC_ROLLOUTS if a.allow_rollouts is None else a.allow_rollouts
+  if num_rollouts != want:
+    hint = f"pass --allow-rollouts {num_rollouts} to score them anyway" if a.allow_rollouts is None else \
+        f"--allow-rollouts says {want}"
+    raise UserError(f"{a.rollouts}: {num_rollouts} rollouts per scenario, WOSAC scores exactly "
+                    f"{WOSAC_ROLLOUTS} ({hint})")
   index = mio.index_by_scenario(rollouts, a.rollouts)
   ids, scenes = load_scenes(paths)
   if not ids:
@@ -131,6 +148,7 @@ def main(argv) -> int:
     out["max_abs_diff"] = diffs
     print(table)
     print(f"max abs difference over all fields: {max(diffs.values()):.3e}")
+  out["num_rollouts"] = num_rollouts
   _write_json(a.json, out)
   agg = out["aggregate"]
   print(f"metametric={agg['metametric']:.6f} minADE={agg['min_average_displacement_error']:.4f} "

@@ -21,7 +21,7 @@ import re
 from tqdm import tqdm
 
 from decompgail_jax import submission
-from decompgail_jax.cli.common import make_parser, run
+from decompgail_jax.cli.common import check_float_rollouts, make_parser, no_files_error, run
 from decompgail_jax.configlib import load_config
 from decompgail_jax.data.scenario import read_scenarios
 from decompgail_jax.errors import UserError
@@ -36,6 +36,8 @@ def scenario_files(patterns) -> list[str]:
     if not hits:
       raise FileNotFoundError(f"{pat}: no scenario file matches")
     for h in hits:
+      if os.path.isdir(h):
+        raise no_files_error(h, "scenario file")
       if not os.path.isfile(h):
         raise FileNotFoundError(f"{h}: no such scenario file")
     files += hits
@@ -99,6 +101,7 @@ def main(argv) -> int:
     rollouts = submission.load_rollouts_npz(args.rollouts)
   else:
     rollouts = submission.read_submission(args.rollouts)
+  check_float_rollouts(rollouts, args.rollouts)
   meta["num_model_parameters"] = num_params_from(args)
   submission.check_metadata(meta, source=args.config.partition(':')[0])  # metadata errors before the slow scenario scan
   sim_ids = sim_agents_from_files(scenario_files(args.scenarios), progress)

@@ -80,6 +80,9 @@ def main(argv) -> int:
   p.add_argument("--index", type=int, default=0, help="which record (default 0)")
   p.add_argument("--json", action="store_true", help="print one JSON object")
   args = p.parse_args(argv)
+  if os.path.isdir(args.file):  # one file only, so no 'DIR/*' hint
+    raise UserError(f"{args.file}: is a folder, not a scenario file; give one file in it, e.g. "
+                    f"{os.path.join(args.file, 'NAME.tfrecord')}")
   if not os.path.isfile(args.file):
     raise FileNotFoundError(f"{args.file}: no such file")
   data = read_record(args.file, args.index)

@@ -5,15 +5,30 @@
 
 One output shard per input shard, resumable (finished shards are skipped), with DIR/manifest.json;
 prints a dataset summary at the end. Without --input, the config's `inputs.SPLIT` folder is used.
+One job per output folder (DIR/.lock: a second one is refused while the first runs).
 """
 from __future__ import annotations
 
+import glob
 import os
 
-from decompgail_jax.cli.common import make_parser, preset_graphs, run
+from decompgail_jax.cli.common import make_parser, no_files_error, preset_graphs, run
 from decompgail_jax.errors import UserError
 
 SPLITS = ("training", "validation", "testing")
+
+
+def check_input(inp: str) -> None:
+  """A folder is read file by file, not recursively: one of folders only (or a glob of folders) gets
+  the hint to name the files."""
+  if os.path.isdir(inp):
+    if not any(e.is_file() and not e.name.startswith(".") for e in os.scandir(inp)):
+      raise UserError(f"--input {inp}: the folder has no files (only folders?); give the files, e.g. "
+                      f"'{inp.rstrip('/')}/*/*.tfrecord*' (quoted)")
+    return
+  hits = glob.glob(os.path.expanduser(inp))
+  if hits and all(os.path.isdir(h) for h in hits):
+    raise no_files_error(inp, "input file")
 
 
 def main(argv) -> int:
@@ -43,8 +58,14 @@ def main(argv) -> int:
     inp = cfg.get("inputs", {}).get(args.split, "") if "inputs" in cfg else ""
     if not inp:
       raise UserError(f"--input is missing and the config has no inputs.{args.split} folder")
-  man = pp.preprocess(inp, args.output, cfg, workers=args.workers, split=args.split, progress=not args.quiet,
-                      graphs=preset_graphs())
+  check_input(inp)
+  pp.resolve_inputs(inp)  # no input: fail before the output folder (and its lock) exists
+  if os.path.exists(args.output) and not os.path.isdir(args.output):
+    raise UserError(f"--output {args.output}: is a file, not a cache folder")
+  from decompgail_jax.train import workdir_lock
+  with workdir_lock.locked(args.output):
+    man = pp.preprocess(inp, args.output, cfg, workers=args.workers, split=args.split, progress=not args.quiet,
+                        graphs=preset_graphs())
   print(pp.format_summary(man, args.output))
   return 0 if man["failed_shards"] == 0 else 1
 

@@ -24,6 +24,7 @@ import optax
 
 from decompgail_jax.errors import UserError
 from decompgail_jax.train import checkpointing, mesh as mesh_lib, metrics_log, optim, state as state_lib
+from decompgail_jax.train import workdir_lock
 from decompgail_jax.train.task import BCTask, DataSpec, TokenPredictions, make_task
 
 _log = logging.getLogger(__name__)
@@ -264,9 +265,30 @@ def _warm_start(cfg: ml_collections.ConfigDict, task: BCTask, tx: optax.Gradient
                  out_shardings=jax.tree.map(lambda a: a.sharding, abstract))(params, loop_key)
 
 
+def check_train_config(cfg: ml_collections.ConfigDict) -> None:
+  """Impossible `train.*` values are a one-line config error naming the field, before any work."""
+  for name, low in (("num_steps", 1), ("global_batch", 1), ("grad_accum_steps", 1), ("log_every", 1),
+                    ("checkpoint_every", 1), ("keep", 1), ("eval_every", 0), ("keep_best", 0)):
+    if name in cfg and int(cfg[name]) < low:
+      raise UserError(f"config: train.{name}={cfg[name]}: must be >= {low}")
+  lr = float(cfg.get("learning_rate", 1.0))
+  if not (lr > 0 and math.isfinite(lr)):  # NaN fails `> 0` too
+    raise UserError(f"config: train.learning_rate={cfg.learning_rate}: must be a finite number > 0")
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: BCTask | None = None,
                        mesh: jax.sharding.Mesh | None = None, stop: StopSignals | None = None) -> TrainResult:
-  """Trains (or resumes) BC in `workdir`: checkpoints, metrics.jsonl, tb/ and a progress bar."""
+  """Trains (or resumes) BC in `workdir`: checkpoints, metrics.jsonl, tb/ and a progress bar.
+
+  One run per workdir (`workdir_lock`: a second one is a one-line error); the first JAX process
+  holds the lock for all of them."""
+  check_train_config(config.train)
+  with workdir_lock.locked(workdir, enabled=jax.process_index() == 0):
+    return _train_and_evaluate(config, workdir, task, mesh, stop)
+
+
+def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: BCTask | None,
+                        mesh: jax.sharding.Mesh | None, stop: StopSignals | None) -> TrainResult:
   cfg = config.train
   mesh = mesh_lib.make_mesh() if mesh is None else mesh
   accum = int(cfg.grad_accum_steps)

@@ -52,6 +52,7 @@ from decompgail_jax.sim.config import RolloutConfig
 from decompgail_jax.tokens import agent as agent_tok
 from decompgail_jax.tokens import map as map_tok
 from decompgail_jax.train import checkpointing, mesh as mesh_lib, metrics_log, optim
+from decompgail_jax.train import workdir_lock
 from decompgail_jax.train.bc import StopSignals, TrainingDivergedError
 from decompgail_jax.train.gail_config import GailLossConfig
 from decompgail_jax.xla_options import compiler_options, rollout_compiler_options
@@ -490,13 +491,32 @@ def initial_state(config, spec: GailSpec, init: str | None, table, vocab_hash: s
   return state, abstract
 
 
+def check_gail_config(g: ml_collections.ConfigDict) -> None:
+  """Impossible `gail.*` values are a one-line config error naming the field, before any work."""
+  for name, low in (("num_iterations", 1), ("global_batch", 1), ("log_every", 1), ("checkpoint_every", 1),
+                    ("keep", 1), ("eval_every", 0)):
+    if name in g and int(g[name]) < low:
+      raise UserError(f"config: gail.{name}={g[name]}: must be >= {low}")
+  for section in ("policy_optim", "disc_optim"):
+    lr = float(g[section].learning_rate) if section in g else 1.0
+    if not (lr > 0 and math.isfinite(lr)):  # NaN fails `> 0` too
+      raise UserError(f"config: gail.{section}.learning_rate={lr}: must be a finite number > 0")
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, init: str | None = None,
                        mesh: jax.sharding.Mesh | None = None, stop: StopSignals | None = None,
                        max_iterations: int | None = None, desc: str = "gail") -> GailResult:
   """Fine-tunes (or resumes) in `workdir`: checkpoints, metrics.jsonl, tb/ and a progress bar (`desc`).
 
   init: a BC workdir / checkpoint dir (needed unless `workdir` already has a checkpoint, which
-  wins). max_iterations: stop (with a checkpoint) after this many iterations of this call."""
+  wins). max_iterations: stop (with a checkpoint) after this many iterations of this call.
+  One run per workdir (`workdir_lock`, held by the first JAX process)."""
+  check_gail_config(config.gail)
+  with workdir_lock.locked(workdir, enabled=jax.process_index() == 0):
+    return _train_and_evaluate(config, workdir, init, mesh, stop, max_iterations, desc)
+
+
+def _train_and_evaluate(config, workdir, init, mesh, stop, max_iterations, desc) -> GailResult:
   from decompgail_jax.data.loader import SceneLoader
   from decompgail_jax.train.smart_task import load_vocabulary
 
