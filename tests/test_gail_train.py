@@ -4,6 +4,7 @@ iteration on 8 fake CPU devices equals the single-device one; the README snippet
 
 The 8-device iteration compiles once for the module (`make_iteration_fn` is cached per spec and
 mesh); the single-device comparison compiles a second time."""
+import dataclasses
 import os
 import re
 
@@ -228,3 +229,27 @@ def test_stage_specs_share_what_methods_share():
   shared = {k: ps(k, ["disc.runtime_k=True"]) for k in ("k5", "all")}
   assert gail.stage_specs(shared["k5"])[1] == gail.stage_specs(shared["all"])[1]
   assert [gail.neighbour_limit(shared[k]) for k in ("k5", "all")] == [5, np.iinfo(np.int32).max]
+  # The BC term's noisy tokenization is read by the collect stage only.
+  cn, dn, pn = gail.stage_specs(gail.GailSpec.from_config(load_config(os.path.join(ROOT, "configs/decompgail.py:x"),
+                                                                      ["gail.bc_token_noise_k=16"])))
+  assert cn != c and cn.bc_noise_k == 16 and dn == d and pn == p
+
+
+def test_bc_noise_changes_the_bc_term_only(world):
+  """gail.bc_token_noise_k: the BC inputs and targets come from the noisy chain; the discriminator's
+  expert and the rollouts are those of a run without it."""
+  config = world["config"]
+  spec = gail.GailSpec.from_config(config)
+  noisy = dataclasses.replace(spec, bc_noise_k=4, bc_noise_temperature=0.05)
+  table = agent_tok.vocab_table(world["vocab"])
+  rng = np.random.default_rng(5)
+  from decompgail_jax.data.loader import Batch, stack_scenes
+  batch = Batch(scene=stack_scenes([_scene(rng, i) for i in range(2)]), mask=np.ones(2, bool))
+  key = jax.random.key(1)
+  plain_d = jax.jit(lambda p, b, k: gail.collect(p, b, table, k, spec=spec))(world["params"], batch, key)
+  noisy_d = jax.jit(lambda p, b, k: gail.collect(p, b, table, k, spec=noisy))(world["params"], batch, key)
+  same = lambda a, b: all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+  assert same(plain_d.expert, noisy_d.expert) and same(plain_d.policy, noisy_d.policy)
+  assert same(plain_d.actions, noisy_d.actions)
+  assert not same(plain_d.bc_inputs.pos, noisy_d.bc_inputs.pos)
+  assert np.array_equal(np.asarray(plain_d.bc_mask), np.asarray(noisy_d.bc_mask))

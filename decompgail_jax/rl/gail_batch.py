@@ -79,18 +79,24 @@ class Scores:
 
 
 def prepare_scene(policy_params, model: SmartPolicy, table: agent_tok.VocabTable, scene, ro: RolloutOutput,
-                  ok=True, heading_threshold: float = 1.5) -> SceneData:
-  """One scene (no batch axis) and its rollouts (RolloutOutput fields without S) -> SceneData."""
+                  ok=True, heading_threshold: float = 1.5, bc_noise: agent_tok.TokenNoise | None = None) -> SceneData:
+  """One scene (no batch axis) and its rollouts (RolloutOutput fields without S) -> SceneData.
+
+  bc_noise: the BC term's inputs and targets from SMART's noisy tokenization, as a policy
+  pretrained with it was (else that term pulls it back to plain teacher forcing); the
+  discriminator's expert samples stay the clean tokenized log."""
   tokens = agent_tok.tokenize_scene(scene, table, heading_threshold)
+  bc_tokens = tokens if bc_noise is None else agent_tok.tokenize_scene(scene, table, heading_threshold, noise=bc_noise)
   mt = map_tok.map_tokens(scene)
   mf = jax.lax.stop_gradient(model.apply({"params": policy_params}, mt, method=SmartPolicy.encode_map))
   sim = ro.agent_valid
   expert = agent_inputs(tokens, table, scene.agent_shape, valid=tokens.valid & sim[:, None])
   policy = jax.vmap(lambda i, p, h, v: agent_inputs(tokens, table, scene.agent_shape, pos=p, heading=h, valid=v,
                                                     idx=i))(ro.idx, ro.pos, ro.heading, ro.valid)
-  bc_inputs = agent_inputs(tokens, table, scene.agent_shape)
-  target, mask = agent_tok.recovery_targets(table, tokens.agent_type, tokens.pos, tokens.heading, tokens.valid,
-                                            tokens.gt_pos_raw, tokens.gt_head_raw, tokens.gt_valid_raw)
+  bc_inputs = agent_inputs(bc_tokens, table, scene.agent_shape)
+  target, mask = agent_tok.recovery_targets(table, bc_tokens.agent_type, bc_tokens.pos, bc_tokens.heading,
+                                            bc_tokens.valid, bc_tokens.gt_pos_raw, bc_tokens.gt_head_raw,
+                                            bc_tokens.gt_valid_raw)
   ok = jnp.asarray(ok, bool)
   return SceneData(map_tokens=mt, map_feats=mf, expert=expert, policy=policy, bc_inputs=bc_inputs,
                    bc_targets=target, bc_mask=mask & scene.agent_mask[:, None] & ok,

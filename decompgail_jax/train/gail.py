@@ -85,6 +85,8 @@ class GailSpec:
   policy_optim: optim.OptimConfig
   disc_optim: optim.OptimConfig
   heading_threshold: float = 1.5
+  bc_noise_k: int = 1                # the BC term's noisy tokenization (gail.bc_token_noise_k; 1: off)
+  bc_noise_temperature: float = 0.2
 
   @classmethod
   def from_config(cls, config: ml_collections.ConfigDict) -> "GailSpec":
@@ -94,7 +96,9 @@ class GailSpec:
                  rollout=RolloutConfig.from_config(config.rollout), loss=GailLossConfig.from_config(g),
                  policy_optim=optim.OptimConfig.from_config(g.policy_optim, int(g.num_iterations)),
                  disc_optim=optim.OptimConfig.from_config(g.disc_optim, int(g.num_iterations)),
-                 heading_threshold=float(config.tokens.heading_threshold))
+                 heading_threshold=float(config.tokens.heading_threshold),
+                 bc_noise_k=int(g.get("bc_token_noise_k", 1)),
+                 bc_noise_temperature=float(g.get("bc_token_noise_temperature", 0.2)))
     except (ValueError, TypeError) as e:
       raise UserError(f"config: {e}") from None
 
@@ -159,8 +163,14 @@ def collect_with_rollouts(policy_params, batch, table: agent_tok.VocabTable, key
   scenes = batch.scene
   ro = rollout_lib.rollout(policy_params, model, scenes, rollout_lib.scene_keys(key, scenes.scenario_index),
                            spec.rollout, table)
-  data = jax.vmap(lambda s, r, ok: gb.prepare_scene(policy_params, model, table, s, r, ok,
-                                                    spec.heading_threshold))(scenes, ro, batch.mask)
+  if spec.bc_noise_k > 1:  # fold_in: the rollout keys stay those of runs without BC noise
+    keys = jax.random.split(jax.random.fold_in(key, 0xBC), scenes.scenario_index.shape[0])
+    data = jax.vmap(lambda s, r, ok, k: gb.prepare_scene(
+        policy_params, model, table, s, r, ok, spec.heading_threshold,
+        bc_noise=agent_tok.TokenNoise(k, spec.bc_noise_k, spec.bc_noise_temperature)))(scenes, ro, batch.mask, keys)
+  else:
+    data = jax.vmap(lambda s, r, ok: gb.prepare_scene(policy_params, model, table, s, r, ok,
+                                                      spec.heading_threshold))(scenes, ro, batch.mask)
   return data, ro
 
 
@@ -251,6 +261,7 @@ def stage_specs(spec: GailSpec) -> tuple[GailSpec, GailSpec, GailSpec]:
   canon_loss = GailLossConfig()
   canon_opt = optim.OptimConfig()
   canon_heading = GailSpec.__dataclass_fields__["heading_threshold"].default
+  canon_noise = {f: GailSpec.__dataclass_fields__[f].default for f in ("bc_noise_k", "bc_noise_temperature")}
   loss_policy = dataclasses.replace(spec.loss, **{f: getattr(canon_loss, f) for f in _DISC_ONLY})
   loss_disc = dataclasses.replace(canon_loss, **{f: getattr(spec.loss, f) for f in _DISC_ONLY})
   c = dataclasses.replace(spec, disc=canon_disc, loss=canon_loss, policy_optim=canon_opt, disc_optim=canon_opt)
@@ -258,9 +269,9 @@ def stage_specs(spec: GailSpec) -> tuple[GailSpec, GailSpec, GailSpec]:
   # a policy-backbone discriminator is built from config.model: the stage reads it then
   d_model = spec.model if spec.disc.backbone == "policy" else ModelConfig()
   d = dataclasses.replace(spec, model=d_model, rollout=RolloutConfig(), disc=disc, loss=loss_disc,
-                          policy_optim=canon_opt, heading_threshold=canon_heading)
+                          policy_optim=canon_opt, heading_threshold=canon_heading, **canon_noise)
   p = dataclasses.replace(spec, disc=canon_disc, loss=loss_policy, disc_optim=canon_opt,
-                          heading_threshold=canon_heading)
+                          heading_threshold=canon_heading, **canon_noise)
   return c, d, p
 
 

@@ -73,6 +73,8 @@ def gail_section() -> ml_collections.ConfigDict:
       # social PPO
       gamma=0.99, gae_lambda=0.95, clip=0.2, value_weight=1e-3, bc_weight=1.0, entropy_weight=0.0,
       normalize_advantages=True, label_smoothing=0.1,
+      # the BC term's tokenization: SMART's noisy one (k > 1) for a policy pretrained with it (bc_nano_synthetic: 16)
+      bc_token_noise_k=1, bc_token_noise_temperature=0.2,
       unfreeze_map=False,
       policy_optim=optim_section(5e-5), disc_optim=optim_section(1e-4),
   ))
