@@ -16,6 +16,8 @@ import os
 import re
 import tarfile
 import tempfile
+import zipfile
+import zlib
 from typing import Iterable, Mapping
 
 import numpy as np
@@ -367,16 +369,36 @@ def read_submission(path) -> dict[str, np.ndarray]:
   return out
 
 
-def load_rollouts_npz(path: str) -> dict[str, np.ndarray]:
-  """Loads a rollouts `.npz` (the project's layout) and checks its shapes."""
+def load_rollouts_npz(path: str, n_steps: int | None = N_STEPS) -> dict[str, np.ndarray]:
+  """Loads a rollouts `.npz` (the project's layout): the one reader of these files (bin/evaluate,
+  bin/export_submission, bin/visualize, the official bridge).
+
+  One-line `UserError`s name the file and the field: not a zip, a member that is damaged or truncated
+  (CRC, zlib, .npy header), missing fields, shapes that disagree, a time axis other than `n_steps`
+  (80: 8 s at 10 Hz; None accepts any).
+  """
   if not os.path.isfile(path):
     raise FileNotFoundError(f"{path}: no such rollouts file")
+  damaged = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error)
   try:
-    with np.load(path, allow_pickle=False) as z:
-      d = {k: z[k] for k in z.files}
-  except (ValueError, OSError) as e:
-    raise UserError(f"{path}: not a rollouts .npz ({e})") from None
+    z = np.load(path, allow_pickle=False)
+  except damaged as e:
+    raise UserError(f"{path}: not a rollouts .npz ({type(e).__name__}: {' '.join(str(e).split())})") from None
+  if not isinstance(z, np.lib.npyio.NpzFile):
+    raise UserError(f"{path}: is a single .npy array, not a rollouts .npz archive")
+  d = {}
+  with z:
+    for k in z.files:
+      try:
+        d[k] = z[k]
+      except damaged as e:
+        raise UserError(f"{path}: field {k} cannot be read, the file is damaged or truncated "
+                        f"({type(e).__name__}: {' '.join(str(e).split())})") from None
   _check_layout(d, where=path)
+  T = np.shape(d["x"])[3]
+  if n_steps is not None and T != n_steps:
+    raise UserError(f"{path}: field x has {T} steps on its time axis (shape {list(np.shape(d['x']))}), "
+                    f"want {n_steps} (8 s at 10 Hz after the current step)")
   return d
 
 

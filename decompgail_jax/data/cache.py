@@ -3,11 +3,13 @@
 Record format (deterministic bytes, no pickle): b"DGSC" | uint32 header length | JSON header
 [[field, dtype, shape], ...] in `Scene` field order | the fields' raw C-order little-endian bytes,
 concatenated. Shards are ArrayRecord files (`*.arrayrecord`, one record per chunk so random
-access reads one record; zstd compresses the padding away).
+access reads one record; zstd compresses the padding away). A damaged shard (truncated, a chunk whose
+hash fails) is a one-line UserError naming the shard and the record, from every reader.
 """
 from __future__ import annotations
 
 import dataclasses
+import errno
 import glob
 import json
 import os
@@ -74,31 +76,61 @@ def write_shard(path: str, records: Iterable[bytes], options: str = DEFAULT_WRIT
 
   tmp = shard_temp_path(path)
   n = 0
-  w = array_record_module.ArrayRecordWriter(tmp, options)
   try:
-    for r in records:
-      w.write(r)
-      n += 1
-  except BaseException:
-    w.close()
-    os.remove(tmp)
+    w = array_record_module.ArrayRecordWriter(tmp, options)
+    try:
+      for r in records:
+        w.write(r)
+        n += 1
+    finally:
+      w.close()
+    with open(tmp, "rb+") as f:
+      os.fsync(f.fileno())
+    os.replace(tmp, path)
+  except RuntimeError as e:  # the C++ writer reports a full disk as a RuntimeError
+    if "No space left on device" in str(e):
+      raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), path) from None
     raise
-  w.close()
-  with open(tmp, "rb+") as f:
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
+  finally:
+    if os.path.exists(tmp):  # never leave a half-written shard behind (not even under the temp name)
+      os.remove(tmp)
   return n
+
+
+_REBUILD = "delete it and its .done.json, then rerun bin/preprocess"
+
+
+def _damaged(path: str, e: BaseException, what: str = "is not a readable ArrayRecord shard") -> UserError:
+  """The one line for a shard the ArrayRecord / Riegeli reader refused (truncated, bad chunk hash)."""
+  why = " ".join(str(e).split()) or "truncated or damaged"
+  return UserError(f"{path}: {what} ({why}); {_REBUILD}")
+
+
+def _open_reader(path: str):
+  from array_record.python import array_record_module
+
+  try:
+    r = array_record_module.ArrayRecordReader(path)
+  except RuntimeError as e:
+    raise _damaged(path, e) from None
+  if not r.ok():  # a truncated file opens "not ok" (no footer); close() then raises an empty RuntimeError
+    try:
+      r.close()
+    except RuntimeError as e:
+      raise _damaged(path, e) from None
+    raise _damaged(path, RuntimeError(""))
+  return r
 
 
 def read_shard(path: str) -> list[bytes]:
   """All record bytes of one ArrayRecord shard, in order."""
-  from array_record.python import array_record_module
-
   if not os.path.isfile(path):
     raise FileNotFoundError(f"{path}: no such shard")
-  r = array_record_module.ArrayRecordReader(path)
+  r = _open_reader(path)
   try:
     return list(r.read_all())
+  except RuntimeError as e:
+    raise _damaged(path, e, "has a corrupt record") from None
   finally:
     r.close()
 
@@ -138,7 +170,12 @@ class SceneDataSource:
     import grain.python as grain  # lazy: preprocessing workers do not need grain
 
     self._paths = shard_paths(cache_dir_or_paths)
-    self._src = grain.ArrayRecordDataSource(self._paths)
+    self._counts = None  # records per shard, counted when an error must name its shard
+    try:
+      self._src = grain.ArrayRecordDataSource(self._paths)
+    except RuntimeError:
+      self.record_counts()  # names the shard that cannot be opened
+      raise
 
   @property
   def paths(self) -> list[str]:
@@ -147,8 +184,39 @@ class SceneDataSource:
   def __len__(self) -> int:
     return len(self._src)
 
+  def record_counts(self) -> list[int]:
+    """Records per shard (opening each shard: a damaged one is a one-line UserError naming it)."""
+    if self._counts is None:
+      counts = []
+      for p in self._paths:
+        r = _open_reader(p)
+        try:
+          counts.append(int(r.num_records()))
+        finally:
+          r.close()
+      self._counts = counts
+    return list(self._counts)
+
+  def locate(self, index: int) -> tuple[str, int]:
+    """(shard path, record index in that shard) of global record `index`."""
+    index = int(index)
+    for p, n in zip(self._paths, self.record_counts()):
+      if index < n:
+        return p, index
+      index -= n
+    raise IndexError(f"cache record {index} is past the end")
+
   def __getitem__(self, index) -> Scene:
-    return decode_scene(self._src[index], source=f"cache record {int(index)}")
+    try:
+      data = self._src[index]
+    except RuntimeError as e:  # Riegeli: a chunk hash mismatch or a truncated chunk
+      path, j = self.locate(index)
+      raise _damaged(path, e, f"record {j} is corrupt") from None
+    try:
+      return decode_scene(data, source=f"cache record {int(index)}")
+    except UserError as e:
+      path, j = self.locate(index)
+      raise UserError(f"{path}: record {j}: {str(e).split(': ', 1)[-1]}; {_REBUILD}") from None
 
   def __repr__(self) -> str:
     return f"SceneDataSource({len(self._paths)} shards, {len(self)} scenes)"

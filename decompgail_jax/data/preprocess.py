@@ -11,11 +11,11 @@ are counted first (a header scan), and record r of input s gets index offset[s] 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import glob
 import json
 import multiprocessing
 import os
-import struct
 import time
 
 import ml_collections
@@ -194,23 +194,9 @@ def scene_from_scenario(sc: scn.Scenario, data_cfg: ml_collections.ConfigDict, s
 def count_records(path: str) -> int:
   """Record slots of a TFRecord file as `read_tfrecord_resilient` yields them (header scan, no payload read).
 
-  A framing error (truncated header or record, bad length CRC) counts as one slot and ends the file.
+  A damaged header (truncated, bad length CRC) counts as one slot; the scan goes on at the next intact record.
   """
-  size = os.path.getsize(path)
-  n, off = 0, 0
-  with open(path, "rb") as f:
-    while off < size:
-      f.seek(off)
-      header = f.read(12)
-      n += 1
-      if len(header) < 12:
-        return n
-      (length,) = struct.unpack("<Q", header[:8])
-      (crc,) = struct.unpack("<I", header[8:])
-      if tfrecord.masked_crc32c(header[:8]) != crc or off + 16 + length > size:
-        return n
-      off += 16 + length
-  return n
+  return sum(1 for _ in tfrecord.record_slots(path))
 
 
 def resolve_inputs(input_glob: str) -> list[str]:
@@ -233,12 +219,29 @@ def _fingerprint(cfg_dict: dict, split: str) -> str:
   return json.dumps({"config": cfg_dict, "split": split}, sort_keys=True)
 
 
+def _disk_full(path: str) -> UserError:
+  return UserError(f"{path}: no space left on device (finished shards are kept; free space and rerun to resume)")
+
+
+def _is_disk_full(e: OSError) -> bool:
+  return e.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
 def _write_json(path: str, obj) -> None:
+  """Atomically (temp name + rename; the temp file goes on failure); a full disk is a one-line UserError."""
   tmp = f"{path}.tmp-{os.getpid()}"
-  with open(tmp, "w") as f:
-    json.dump(obj, f, indent=1, sort_keys=True)
-    f.write("\n")
-  os.replace(tmp, path)
+  try:
+    with open(tmp, "w") as f:
+      json.dump(obj, f, indent=1, sort_keys=True)
+      f.write("\n")
+    os.replace(tmp, path)
+  except OSError as e:
+    if _is_disk_full(e):
+      raise _disk_full(path) from None
+    raise
+  finally:
+    if os.path.exists(tmp):
+      os.remove(tmp)
 
 
 def _empty_stats() -> dict:
@@ -273,11 +276,12 @@ def _process_shard(task: dict) -> dict:
   errors, stats = [], _empty_stats()
   graphs = task["graphs"]
   hists: dict[str, list[int]] = {}
-  skipped = 0
+  skipped = unread = 0
 
   def on_error(i, e):
-    nonlocal skipped
+    nonlocal skipped, unread
     skipped += 1
+    unread += getattr(e, "unread", 0)  # bytes of damaged records (tfrecord.SkippedRecordError)
     errors.append(" ".join(str(e).split()))
 
   def scenes():
@@ -297,12 +301,16 @@ def _process_shard(task: dict) -> dict:
 
   try:
     n = cache.write_shard(out, scenes(), task["writer_options"])
-  except (UserError, OSError) as e:
+  except OSError as e:
+    if _is_disk_full(e):  # every later shard would fail too: stop the job, keep the finished shards
+      raise _disk_full(out) from None
+    return {"input": path, "output": task["output"], "done": False, "error": " ".join(str(e).split())}
+  except UserError as e:
     return {"input": path, "output": task["output"], "done": False, "error": " ".join(str(e).split())}
   side = {"input": path, "input_size": task["input_size"], "input_mtime_ns": task["input_mtime_ns"],
           "output": task["output"], "offset": offset, "records": records, "scenarios": n, "skipped": skipped,
-          "errors": errors, "scenario_ids": ids, "stats": stats, "neighbours": hists, "bytes": os.path.getsize(out),
-          "fingerprint": task["fingerprint"], "done": True}
+          "unread_bytes": unread, "errors": errors, "scenario_ids": ids, "stats": stats, "neighbours": hists,
+          "bytes": os.path.getsize(out), "fingerprint": task["fingerprint"], "done": True}
   _write_json(task["sidecar"], side)
   return side
 
@@ -341,8 +349,9 @@ def preprocess(input_glob: str, output_dir: str, data_cfg: ml_collections.Config
 
   One ArrayRecord shard per input shard; `workers` > 1 runs shards in a process pool. Finished
   shards (sidecar matching input size/mtime, offset and config) are skipped; stale temp files of an
-  interrupted run are removed and their shards redone. Corrupt records and unusable scenarios are
-  logged in the manifest's "errors" and counted in "skipped"; a shard that cannot be read at all is
+  interrupted run are removed and their shards redone. Corrupt records and unusable scenarios (NaN / inf
+  values included) are logged in the manifest's "errors" and counted in "skipped", the bytes of corrupt
+  records that were not read in "unread_bytes" (per shard and in all); a shard that cannot be read at all is
   reported (not done) and retried by the next run. With `graphs` (`neighbours.preset_graphs` of the
   model presets) "neighbours" holds, per graph and radius, the histogram of sources within the radius over sampled targets (neighbours.py,
   NEIGHBOUR_TARGETS per scene), so the summary says how often each preset's caps bind.
@@ -353,6 +362,8 @@ def preprocess(input_glob: str, output_dir: str, data_cfg: ml_collections.Config
 
   t0 = time.time()
   inputs = resolve_inputs(input_glob)
+  if os.path.exists(output_dir) and not os.path.isdir(output_dir):
+    raise UserError(f"{output_dir}: the output exists and is not a folder (give a cache folder)")
   os.makedirs(output_dir, exist_ok=True)
   _remove_stale_temps(output_dir)
   cfg_dict = data_cfg.to_dict()
@@ -412,8 +423,9 @@ def preprocess(input_glob: str, output_dir: str, data_cfg: ml_collections.Config
       errors.append(r["error"])
     shards.append({"input": t["input"], "output": t["output"], "offset": t["offset"], "records": t["records"],
                    "scenarios": r.get("scenarios", 0), "skipped": r.get("skipped", 0), "bytes": r.get("bytes", 0),
-                   "done": bool(r.get("done"))})
+                   "unread_bytes": r.get("unread_bytes", 0), "done": bool(r.get("done"))})
   manifest = {"scenarios": sum(s["scenarios"] for s in shards), "skipped": sum(s["skipped"] for s in shards),
+              "unread_bytes": sum(s["unread_bytes"] for s in shards),
               "failed_shards": sum(not s["done"] for s in shards), "errors": errors, "shards": shards,
               "config": cfg_dict, "split": split, "input": input_glob, "stats": stats,
               "neighbours": {"targets_per_scene": NEIGHBOUR_TARGETS, "histograms": hists,
@@ -449,6 +461,9 @@ def format_summary(manifest: dict, output_dir: str = "") -> str:
       f"{s['lane_points_max']} (cap {cfg['max_lane_points']}), signal lanes max {s['signal_lanes_max']} "
       f"(cap {cfg['max_signal_lanes']})",
   ]
+  if manifest.get("unread_bytes"):
+    lines.append(f"  damaged input: {manifest['unread_bytes']} bytes of corrupt records were not read "
+                 f"(see the skipped lines)")
   nb = manifest.get("neighbours")
   if nb and nb["histograms"]:
     table = nbr.preset_table(nb["histograms"], {k: {g: tuple(v) for g, v in spec.items()}

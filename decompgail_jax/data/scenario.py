@@ -200,7 +200,8 @@ def parse_scenario(proto_or_bytes, source: str = "<scenario>") -> Scenario:
   """Parses a `scenario_pb2.Scenario` (or its serialized bytes) into a `Scenario`.
 
   Raises `ScenarioError` (one line, naming `source`, the scenario and the field) for a
-  scenario that cannot be used: no tracks, tracks of unequal length, a bad current index or SDC index.
+  scenario that cannot be used: no tracks, tracks of unequal length, a bad current index or SDC index,
+  a NaN / inf value (`check_finite`).
   """
   from waymo_open_dataset.protos import scenario_pb2
 
@@ -295,7 +296,7 @@ def parse_scenario(proto_or_bytes, source: str = "<scenario>") -> Scenario:
       present[t, k] = True
       stop[t, k] = (ls.stop_point.x, ls.stop_point.y, ls.stop_point.z)
 
-  return Scenario(
+  out = Scenario(
       scenario_id=sc.scenario_id,
       timestamps_seconds=np.asarray(sc.timestamps_seconds, np.float64),
       current_time_index=int(sc.current_time_index),
@@ -313,6 +314,46 @@ def parse_scenario(proto_or_bytes, source: str = "<scenario>") -> Scenario:
       dynamic_map_states=DynamicMapStates(lane_id=np.asarray(lane_ids, np.int64), state=state, present=present,
                                           stop_point=stop),
   )
+  check_finite(out, where)
+  return out
+
+
+_STATE_FIELDS = {"x": "center_x", "y": "center_y", "z": "center_z", "heading": "heading", "vx": "velocity_x",
+                 "vy": "velocity_y", "length": "length", "width": "width", "height": "height"}
+
+
+def check_finite(sc: Scenario, where: str) -> None:
+  """Raises `ScenarioError` naming the first NaN / inf: a track state at a valid step, a map point,
+  a stop sign or signal stop point, a timestamp (a NaN there gives NaN metrics downstream, silently)."""
+  tr = sc.tracks
+  for k, proto_name in _STATE_FIELDS.items():
+    bad = ~np.isfinite(getattr(tr, k)) & tr.valid  # invalid steps are ignored everywhere (set to 0 later)
+    if bad.any():
+      a, t = (int(i) for i in np.argwhere(bad)[0])
+      raise ScenarioError(f"{where}: field tracks[{a}].states[{t}].{proto_name} is {getattr(tr, k)[a, t]} "
+                          f"(non-finite; track id {int(tr.object_id[a])})")
+  for kind, polys in (("lane", sc.lanes), ("road_line", sc.road_lines), ("road_edge", sc.road_edges),
+                      ("crosswalk", sc.crosswalks), ("speed_bump", sc.speed_bumps), ("driveway", sc.driveways)):
+    bad = ~np.isfinite(polys.xyz)
+    if bad.any():
+      i, c = (int(j) for j in np.argwhere(bad)[0])
+      f = int(polys.point_feature[i])
+      raise ScenarioError(f"{where}: field map_features (id {int(polys.feature_id[f])}).{kind} point "
+                          f"{i - int(polys.start[f])} {'xyz'[c]} is {polys.xyz[i, c]} (non-finite)")
+  bad = ~np.isfinite(sc.stop_signs.position)
+  if bad.any():
+    i = int(np.argwhere(bad)[0][0])
+    raise ScenarioError(f"{where}: field map_features (id {int(sc.stop_signs.feature_id[i])}).stop_sign.position "
+                        f"is non-finite")
+  dms = sc.dynamic_map_states
+  bad = ~np.isfinite(dms.stop_point) & dms.present[..., None]
+  if bad.any():
+    t, k = (int(j) for j in np.argwhere(bad)[0][:2])
+    raise ScenarioError(f"{where}: field dynamic_map_states[{t}].lane_states (lane {int(dms.lane_id[k])}).stop_point "
+                        f"is non-finite")
+  bad = ~np.isfinite(sc.timestamps_seconds)
+  if bad.any():
+    raise ScenarioError(f"{where}: field timestamps_seconds[{int(np.argmax(bad))}] is non-finite")
 
 
 def read_scenarios(path: str, on_error=None):

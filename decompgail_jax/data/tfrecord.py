@@ -2,17 +2,20 @@
 
 Each record is: uint64 length | uint32 masked_crc32c(length) | data | uint32 masked_crc32c(data),
 little endian. Both CRCs are verified on read; a bad CRC or a truncated record raises
-`CorruptRecordError` naming the file and the byte offset of the record.
+`CorruptRecordError` naming the file and the byte offset of the record. `read_tfrecord_resilient`
+skips damaged records instead, re-synchronising after a damaged header, and says how much it lost.
 """
 from __future__ import annotations
 
+import errno
 import os
 import struct
 from typing import BinaryIO, Iterator
 
 import google_crc32c
+import numpy as np
 
-from decompgail_jax.errors import CorruptRecordError
+from decompgail_jax.errors import CorruptRecordError, UserError
 
 _MASK_DELTA = 0xA282EAD8
 
@@ -29,17 +32,26 @@ def encode_record(data: bytes) -> bytes:
 
 
 def write_tfrecord(path: str | os.PathLike, records) -> int:
-  """Writes `records` (an iterable of bytes) atomically: to `path.tmp`, then renamed. Returns the count."""
+  """Writes `records` (an iterable of bytes) atomically: to `path.tmp`, then renamed. Returns the count.
+  A full disk is a one-line UserError; the temp file is removed on any failure."""
   path = os.fspath(path)
   tmp = f"{path}.tmp-{os.getpid()}"
   n = 0
-  with open(tmp, "wb") as f:
-    for rec in records:
-      f.write(encode_record(rec))
-      n += 1
-    f.flush()
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
+  try:
+    with open(tmp, "wb") as f:
+      for rec in records:
+        f.write(encode_record(rec))
+        n += 1
+      f.flush()
+      os.fsync(f.fileno())
+    os.replace(tmp, path)
+  except OSError as e:
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+      raise UserError(f"{path}: no space left on device (nothing was written under this name)") from None
+    raise
+  finally:
+    if os.path.exists(tmp):  # a failed write leaves no half-written file behind
+      os.remove(tmp)
   return n
 
 
@@ -77,32 +89,111 @@ def read_tfrecord(path: str | os.PathLike, verify: bool = True) -> Iterator[byte
       yield data
 
 
-def read_tfrecord_resilient(path: str | os.PathLike):
-  """Yields (offset, payload or None, error or None); stops after the first framing error.
+class SkippedRecordError(CorruptRecordError):
+  """A damaged record the resilient reader skipped: `unread` bytes from `offset` were not read;
+  reading went on at byte `resume` (None: nothing intact follows, the rest of the file is lost)."""
 
-  After a corrupt length the rest of the file cannot be re-synchronised, so the
-  reader reports the error once and stops; a data-CRC error skips just that record.
+  def __init__(self, path: str, offset: int, what: str, unread: int, resume: int | None, say_bytes: bool = True):
+    self.unread, self.resume = int(unread), resume
+    if say_bytes:
+      what += (f"; {unread} bytes not read, up to the next intact record at byte offset {resume}" if resume is not None
+               else f"; the remaining {unread} bytes of the file were not read (no intact record follows)")
+    super().__init__(path, offset, what)
+
+
+def _next_intact(f: BinaryIO, start: int, size: int, chunk: int = 1 << 24) -> int | None:
+  """The offset of the first record at or after `start` whose framing holds: its length CRC, and
+  its data CRC or the next record's length CRC (so a damaged record there still counts as one).
+
+  After a damaged length the framing is lost; scanning for the next record saves the rest of the
+  file. Candidates are the positions whose 8-byte length fits in the file (numpy, one strided view
+  per alignment); two CRCs must then match (by chance: about 2**-64)."""
+  pos = start
+  while pos + 16 <= size:
+    f.seek(pos)
+    buf = f.read(min(chunk, size - pos))
+    n = len(buf) - 11  # positions with a whole header inside buf
+    if n <= 0:
+      return None
+    fits = np.uint64(size - pos - 16)
+    cands = []
+    for k in range(8):
+      m = (len(buf) - k) // 8
+      lengths = np.frombuffer(buf, "<u8", count=m, offset=k)
+      at = k + 8 * np.flatnonzero(lengths <= fits)
+      cands.append(at[at < n])
+    for p in np.sort(np.concatenate(cands)).tolist():
+      (length,), (crc,) = struct.unpack("<Q", buf[p:p + 8]), struct.unpack("<I", buf[p + 8:p + 12])
+      if pos + p + 16 + length > size or masked_crc32c(buf[p:p + 8]) != crc:
+        continue
+      f.seek(pos + p + 12)
+      body = f.read(length + 4)
+      end = pos + p + 16 + length
+      if (masked_crc32c(body[:length]) == struct.unpack("<I", body[length:])[0]
+          or end == size or _length_crc_holds(f, end)):
+        return pos + p
+    pos += n
+  return None
+
+
+def _length_crc_holds(f: BinaryIO, offset: int) -> bool:
+  f.seek(offset)
+  header = f.read(12)
+  return len(header) == 12 and masked_crc32c(header[:8]) == struct.unpack("<I", header[8:])[0]
+
+
+def _header(f: BinaryIO, offset: int, size: int) -> tuple[int | None, str | None]:
+  """(payload length, None) of an intact header at `offset`, else (None, what is wrong)."""
+  f.seek(offset)
+  header = f.read(12)
+  if len(header) < 12:
+    return None, f"truncated header ({len(header)} of 12 bytes)"
+  (length,), (crc,) = struct.unpack("<Q", header[:8]), struct.unpack("<I", header[8:])
+  if masked_crc32c(header[:8]) != crc:
+    return None, "length CRC mismatch"
+  if offset + 16 + length > size:
+    return None, f"truncated record (expected {length + 4} bytes after the header, got {size - offset - 12})"
+  return length, None
+
+
+def record_slots(path: str | os.PathLike):
+  """Yields (offset, payload length, error or None) for every slot `read_tfrecord_resilient` yields,
+  from the headers alone (a data-CRC error is not seen here, but takes one slot either way)."""
+  path = os.fspath(path)
+  size = os.path.getsize(path)
+  with open(path, "rb") as f:
+    offset = 0
+    while offset < size:
+      length, what = _header(f, offset, size)
+      if what is None:
+        yield offset, length, None
+        offset += 16 + length
+        continue
+      resume = _next_intact(f, offset + 1, size)
+      yield offset, None, SkippedRecordError(path, offset, what, (size if resume is None else resume) - offset, resume)
+      if resume is None:
+        return
+      offset = resume
+
+
+def read_tfrecord_resilient(path: str | os.PathLike):
+  """Yields (offset, payload or None, error or None) for every record slot of a TFRecord file.
+
+  A data-CRC error skips just that record. A damaged header (length CRC, truncation) loses the
+  framing: the reader skips to the next intact record (`_next_intact`) and goes on; the error
+  (`SkippedRecordError`) says how many bytes were not read, and whether anything followed.
   """
   path = os.fspath(path)
   with open(path, "rb") as f:
-    offset = 0
-    while True:
-      f.seek(offset)
-      try:
-        it = iter_records(f, path)
-        off, data = next(it)
-        yield off + offset, data, None
-        offset = f.tell()
-      except StopIteration:
-        return
-      except CorruptRecordError as e:
-        err = CorruptRecordError(path, offset, e.what)
-        if e.what == "data CRC mismatch":
-          # The length was intact: skip exactly this record and go on.
-          f.seek(offset)
-          (length,) = struct.unpack("<Q", f.read(8))
-          yield offset, None, err
-          offset += 12 + length + 4
-          continue
+    for offset, length, err in record_slots(path):
+      if err is not None:
         yield offset, None, err
-        return
+        continue
+      f.seek(offset + 12)
+      body = f.read(length + 4)
+      data = body[:length]
+      if masked_crc32c(data) != struct.unpack("<I", body[length:])[0]:
+        yield offset, None, SkippedRecordError(path, offset, "data CRC mismatch", 16 + length, offset + 16 + length,
+                                               say_bytes=False)
+        continue
+      yield offset, data, None

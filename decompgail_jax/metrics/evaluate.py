@@ -41,6 +41,23 @@ def real_sizes(scene: Scene) -> dict[str, int]:
           "eval": int(np.sum(np.asarray(scene.agent_eval) & np.asarray(scene.agent_mask)))}
 
 
+def check_finite(scene: Scene, rollouts: Rollouts, scenario_id: str) -> None:
+  """One-line `UserError` for a NaN / inf in a scene's float fields or in the rollouts of its agents
+  (the metrics would turn it into NaN results, or into plausible wrong ones after a max / min)."""
+  for k, v in scene.to_dict().items():
+    v = np.asarray(v)
+    if np.issubdtype(v.dtype, np.floating) and not np.all(np.isfinite(v)):
+      raise UserError(f"scenario {scenario_id}: scene field {k} has non-finite values (NaN or inf)")
+  agents = np.asarray(scene.agent_mask, bool)
+  for k in ("x", "y", "z", "heading"):
+    v = np.asarray(getattr(rollouts, k))  # [R, A, 80]
+    n = min(v.shape[1], agents.shape[0])
+    bad = ~np.isfinite(v[:, :n]) & agents[None, :n, None]
+    if bad.any():
+      r, a, t = (int(i) for i in np.argwhere(bad)[0])
+      raise UserError(f"scenario {scenario_id}: rollout field {k} is non-finite (rollout {r}, agent slot {a}, step {t})")
+
+
 def fit_scene(scene: Scene, agents: int, edge: int, lane: int, signal: int) -> Scene:
   """Slices (dropping padding only) or pads a numpy scene to the given agent / point / signal sizes."""
   sizes = {"agent": agents, "edge": edge, "lane": lane}
@@ -123,6 +140,8 @@ def evaluate_rollouts(scenes, rollouts, config: MetricsConfig | str = "2025", *,
   if not scenes:
     raise UserError("evaluate_rollouts: no scenes")
   ids = [str(i) for i in range(len(scenes))] if scenario_ids is None else [str(s) for s in scenario_ids]
+  for sid, s, r in zip(ids, scenes, rollouts):
+    check_finite(s, r, sid)
   sizes = [real_sizes(s) for s in scenes]
   for sid, sz in zip(ids, sizes):
     if sz["edge"] == 0:

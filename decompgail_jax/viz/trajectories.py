@@ -106,36 +106,19 @@ def logged_trajectories(scenario: Scenario, num_steps: int | None = None) -> Tra
 
 
 def load_rollouts(path: str | os.PathLike) -> Rollouts:
-  """Reads and checks a rollout `.npz`; a missing file or a bad field raises a one-line error."""
+  """Reads and checks a rollout `.npz` (`submission.load_rollouts_npz`: one-line errors naming the field)."""
+  from decompgail_jax.submission import load_rollouts_npz
+
   path = str(path)
-  if not os.path.isfile(path):
-    raise FileNotFoundError(f"{path}: rollout file not found")
-  try:
-    data = np.load(path, allow_pickle=False)
-    arrays = {k: data[k] for k in data.files}
-  except Exception as e:  # zipfile / format errors
-    raise UserError(f"{path}: not a readable .npz rollout file ({type(e).__name__}: {e})") from None
-  for k in _REQUIRED:
-    if k not in arrays:
-      raise UserError(f"{path}: field {k} is missing (has {sorted(arrays)})")
-  x = arrays["x"]
-  if x.ndim != 4:
-    raise UserError(f"{path}: field x has shape {x.shape}, expected [S, R, A, 80]")
-  S, R, A, F = x.shape
-  for k in ("y", "z", "heading"):
-    if arrays[k].shape != x.shape:
-      raise UserError(f"{path}: field {k} has shape {arrays[k].shape}, expected {x.shape} like x")
-  if arrays["object_id"].shape != (S, A):
-    raise UserError(f"{path}: field object_id has shape {arrays['object_id'].shape}, expected {(S, A)}")
-  if arrays["scenario_id"].shape != (S,):
-    raise UserError(f"{path}: field scenario_id has shape {arrays['scenario_id'].shape}, expected {(S,)}")
+  arrays = load_rollouts_npz(path)
+  S, R, A, F = arrays["x"].shape
   scalars = {}
   for k, v in arrays.items():
     if k in _REQUIRED:
       continue
     if v.ndim == 4 and v.shape[:3] == (S, R, A) and v.shape[3] > 0 and F % v.shape[3] == 0:
       scalars[k] = v.astype(np.float64)
-  return Rollouts(path=path, x=x.astype(np.float64), y=arrays["y"].astype(np.float64),
+  return Rollouts(path=path, x=arrays["x"].astype(np.float64), y=arrays["y"].astype(np.float64),
                   z=arrays["z"].astype(np.float64), heading=arrays["heading"].astype(np.float64),
                   object_id=arrays["object_id"].astype(np.int64), scenario_id=arrays["scenario_id"].astype(str),
                   scalars=scalars)
