@@ -60,8 +60,11 @@ def get_config(arg=None):
   c.gail_eval_scenes = 8
   c.disc_runtime_k = True
   # Training rollouts sample as the evaluation does (top-k, renormalised; PPO's log-probs are that
-  # distribution's), and the curves use the evaluation sampler too.
-  c.gail_overrides = ["rollout.distribution=top_k", f"rollout.top_k={c.top_k}", f"eval_rollout.top_k={c.top_k}"]
+  # distribution's), the curves use the evaluation sampler too, and the BC term tokenizes as the shipped
+  # BC was trained (noisy, k 16): without it the term pulls the policy back to plain teacher forcing
+  # (docs/study/diagnosis.md).
+  c.gail_overrides = ["rollout.distribution=top_k", f"rollout.top_k={c.top_k}", f"eval_rollout.top_k={c.top_k}",
+                     "gail.bc_token_noise_k=16"]
   c.figure_scenes = 2
   if smoke:
     c.workdir = "runs/study_smoke"
