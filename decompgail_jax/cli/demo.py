@@ -14,7 +14,6 @@
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 
@@ -98,14 +97,7 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
     # Reused only if it scored the same scenes, rollout count and training length (else stale).
     key = {"scenario_ids": list(ids), "num_rollouts": int(cfg.num_rollouts), "seed": int(cfg.seed), "source": source,
            "top_k": int(cfg.top_k)}
-    path = os.path.join(eval_dir, f"{name}.json")
-    if os.path.isfile(path):
-      with open(path) as f:
-        res = json.load(f)
-      if res.get("demo") == key:
-        pl.log(f"{os.path.basename(path)}: reused")
-        return res
-    return pl.evaluate(scenes, ids, make_rollouts(), path, key=key)
+    return pl.cached_evaluate(scenes, ids, make_rollouts, os.path.join(eval_dir, f"{name}.json"), key)
 
   def vocab_table():
     from decompgail_jax.tokens import agent as agent_tok

@@ -153,6 +153,18 @@ def evaluate(scenes, ids, rollouts, path: str, batch_size: int = 4, key=None) ->
   return res
 
 
+def cached_evaluate(scenes, ids, make_rollouts, path: str, key) -> dict:
+  """The evaluation at `path` when it scored exactly `key` (its "demo" entry), else `evaluate` of
+  `make_rollouts()` (called only then)."""
+  if os.path.isfile(path):
+    with open(path) as f:
+      res = json.load(f)
+    if res.get("demo") == key:
+      log(f"{path}: reused")
+      return res
+  return evaluate(scenes, ids, make_rollouts(), path, key=key)
+
+
 # XLA optimisation level 0 (the demo's fast_compile): on CPU about half the compile time.
 
 

@@ -12,7 +12,6 @@ are scored once per evaluation seed into OUT/runs/bc/ and OUT/baselines/.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import shutil
 import subprocess
@@ -56,10 +55,6 @@ def run_dir(cfg, name: str) -> str:
 
 def is_done(cfg, run: Run) -> bool:
   return os.path.isfile(os.path.join(run_dir(cfg, run.slug), "run.json"))
-
-
-def _write_json(path: str, obj) -> None:
-  pl._write_json(path, obj)
 
 
 def git_commit(cfg, paths: list[str], message: str) -> None:
@@ -112,34 +107,26 @@ class Study:
 
   def evaluate_policy(self, params, path: str, seed: int, source) -> dict:
     from decompgail_jax.sim.config import RolloutConfig
-    key = self.key(seed, source)
-    if os.path.isfile(path):
-      with open(path) as f:
-        res = json.load(f)
-      if res.get("demo") == key:
-        pl.log(f"{path}: reused")
-        return res
-    model, table = self._policy()
     c = self.cfg
-    rcfg = RolloutConfig(num_rollouts=int(c.num_rollouts), top_k=int(c.top_k))
-    ro = pl.policy_rollouts(model, params, table, self.scenes, int(c.num_rollouts), int(seed), int(c.rollout_batch),
-                            rollout_cfg=rcfg, fast_compile=bool(c.fast_compile), threads=int(c.rollout_threads))
-    return pl.evaluate(self.scenes, self.ids, ro, path, key=key)
+
+    def make():
+      model, table = self._policy()
+      rcfg = RolloutConfig(num_rollouts=int(c.num_rollouts), top_k=int(c.top_k))
+      return pl.policy_rollouts(model, params, table, self.scenes, int(c.num_rollouts), int(seed),
+                                int(c.rollout_batch), rollout_cfg=rcfg, fast_compile=bool(c.fast_compile),
+                                threads=int(c.rollout_threads))
+    return pl.cached_evaluate(self.scenes, self.ids, make, path, self.key(seed, source))
 
   def baselines(self) -> None:
     """OUT/baselines/<kind>.json (deterministic: one evaluation each) and OUT/runs/bc/eval_seed<s>.json."""
     c = self.cfg
     _, table = self._policy()
     for kind, _ in pl.BASELINES:
-      path = os.path.join(c.out_dir, "baselines", f"{kind}.json")
-      key = self.key(0, {"baseline": kind})
-      if os.path.isfile(path):
-        with open(path) as f:
-          if json.load(f).get("demo") == key:
-            continue
-      ro = pl.baseline_rollouts(self.scenes, kind, int(c.num_rollouts), table if kind == "tokenized_log" else None,
-                                float(self.bc_cfg.tokens.heading_threshold))
-      pl.evaluate(self.scenes, self.ids, ro, path, key=key)
+      make = lambda k=kind: pl.baseline_rollouts(self.scenes, k, int(c.num_rollouts),
+                                                 table if k == "tokenized_log" else None,
+                                                 float(self.bc_cfg.tokens.heading_threshold))
+      pl.cached_evaluate(self.scenes, self.ids, make, os.path.join(c.out_dir, "baselines", f"{kind}.json"),
+                         self.key(0, {"baseline": kind}))
     from decompgail_jax.train import checkpointing
     params = None
     for s in c.eval_seeds:
@@ -172,7 +159,7 @@ class Study:
     written = [out]
     if run.method == "DecompGAIL" and run.seed == int(c.main_seeds[0]) and int(c.figure_scenes) > 0:
       written += self.figures(workdir)
-    _write_json(os.path.join(out, "run.json"), {
+    pl._write_json(os.path.join(out, "run.json"), {
         "method": run.method, "seed": run.seed, "spec": run.spec, "ablation": run.ablation,
         "iterations": int(c.gail_iterations), "gail_batch": int(c.gail_batch), "overrides": list(c.gail_overrides),
         "bc_init": str(c.bc_init), "train_s": round(train_s, 1), "eval_s": round(time.time() - t1, 1),
