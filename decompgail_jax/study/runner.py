@@ -65,9 +65,13 @@ def git_commit(cfg, paths: list[str], message: str) -> None:
     raise UserError(f"--commit: {cfg.out_dir} is not inside a git repository ({root.stderr.strip()})")
   top = root.stdout.strip()
   rel = [os.path.relpath(os.path.abspath(p), top) for p in paths]
+  def git(*cmd):
+    return subprocess.run(["git", "-C", top, *cmd], capture_output=True, text=True)
   for cmd in (["add", "--", *rel], ["commit", "-q", "-m", message, "--", *rel]):
-    r = subprocess.run(["git", "-C", top, *cmd], capture_output=True, text=True)
-    if r.returncode and "nothing to commit" not in r.stdout + r.stderr:
+    if cmd[0] == "commit" and git("diff", "--cached", "--quiet", "--", *rel).returncode == 0:
+      return  # nothing new under these paths (e.g. the report was committed with the run)
+    r = git(*cmd)
+    if r.returncode:
       raise UserError(f"--commit: git {cmd[0]} failed: {(r.stderr or r.stdout).strip().splitlines()[-1]}")
 
 
