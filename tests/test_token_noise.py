@@ -7,14 +7,12 @@ import numpy as np
 import pytest
 
 from decompgail_jax.configlib import load_config
-from decompgail_jax.data import cache
-from decompgail_jax.data.scene import dummy_scene
 from decompgail_jax.errors import UserError
 from decompgail_jax.tokens import agent as ta
 from decompgail_jax.train import bc, checkpointing, mesh as mesh_lib
 
 from test_tokens_agent import data, tokenize  # noqa: F401  (fixtures)
-from test_train_bc_smart import ROOT, TINY
+from test_train_bc_smart import ROOT, TINY, write_dummy_caches
 
 
 def _tok(data, tokenize, noise):
@@ -65,13 +63,7 @@ def test_noisy_chain_samples_near_tokens_and_recovers(data, tokenize):
 
 @pytest.fixture(scope="module")
 def tiny_cache(tmp_path_factory):
-  root = tmp_path_factory.mktemp("noise_cache")
-  for split, n in (("training", 4), ("validation", 2)):
-    os.makedirs(root / split)
-    rng = np.random.default_rng(n)
-    cache.write_shard(str(root / split / f"s0{cache.SHARD_SUFFIX}"),
-                      [cache.encode_scene(dummy_scene(rng, num_real_agents=6)) for _ in range(n)])
-  return root
+  return write_dummy_caches(tmp_path_factory.mktemp("noise_cache"), (("training", 4), ("validation", 2)))
 
 
 def _train(root, workdir, extra):

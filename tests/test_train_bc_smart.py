@@ -21,14 +21,19 @@ TINY = ["data.max_agents=8", "data.max_map_tokens=32", "data.max_edge_points=16"
         "train.progress=False", "data.loader.read_threads=1", "data.loader.device_prefetch=0"]
 
 
-@pytest.fixture(scope="module")
-def bc_run(tmp_path_factory):
-  root = tmp_path_factory.mktemp("cache")
-  for split, n in (("training", 6), ("validation", 3)):
+def write_dummy_caches(root, sizes=(("training", 6), ("validation", 3))):
+  """One shard of dummy scenes (6 real agents) per split under `root`; split i's rng is seeded by its size."""
+  for split, n in sizes:
     os.makedirs(root / split)
     rng = np.random.default_rng(n)
     cache.write_shard(str(root / split / f"s0{cache.SHARD_SUFFIX}"),
                       [cache.encode_scene(dummy_scene(rng, num_real_agents=6)) for _ in range(n)])
+  return root
+
+
+@pytest.fixture(scope="module")
+def bc_run(tmp_path_factory):
+  root = write_dummy_caches(tmp_path_factory.mktemp("cache"))
   cfg = load_config(os.path.join(ROOT, f"configs/bc_nano.py:{root}"), TINY)
   workdir = tmp_path_factory.mktemp("bc")
   result = bc.train_and_evaluate(cfg, str(workdir), mesh=mesh_lib.make_mesh(jax.devices()[:1]))

@@ -108,7 +108,7 @@ def _mean_curve(logs: Sequence[Sequence[dict]], key: str) -> tuple[np.ndarray, n
   return np.asarray(steps), vals.mean(0), vals.std(0)
 
 
-def curves_figure(runs: Mapping[str, list], bc: Sequence[dict], path: str) -> str:
+def curves_figure(runs: Mapping[str, list], path: str) -> str:
   """Meta-metric and collision rate on the fine-tunes' validation subset vs iteration, mean ± std over seeds."""
   from matplotlib.backends.backend_agg import FigureCanvasAgg
   from matplotlib.figure import Figure
@@ -186,7 +186,7 @@ def write_report(out_dir: str, cfg, total_runs: int) -> list[str]:
   if len(n2) > 1:
     out += ["## Ablations (paper Table 2 layout)", "", tables.markdown_table(n2, r2), ""]
   if runs:
-    written.append(curves_figure(runs, bc, os.path.join(fig_dir, "curves.png")))
+    written.append(curves_figure(runs, os.path.join(fig_dir, "curves.png")))
     out += ["## Realism and collisions during fine-tuning", "",
             f"On the first {int(cfg.gail_eval_scenes)} validation scenes every {int(cfg.gail_eval_every)} iterations "
             "(mean ± std over seeds).", "", "![curves](figures/curves.png)", ""]
