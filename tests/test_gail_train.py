@@ -253,3 +253,47 @@ def test_bc_noise_changes_the_bc_term_only(world):
   assert same(plain_d.actions, noisy_d.actions)
   assert not same(plain_d.bc_inputs.pos, noisy_d.bc_inputs.pos)
   assert np.array_equal(np.asarray(plain_d.bc_mask), np.asarray(noisy_d.bc_mask))
+
+
+@pytest.mark.slow
+def test_disc_warmup_trains_the_discriminator_alone(world, tmp_path):
+  """A warm-up iteration (train_policy=False) leaves the policy and its optimizer bit for bit as
+  they were and moves the discriminator; disc_steps=2 moves it further than 1; the loop's
+  gail.disc_warmup_iterations skips the policy update (no PPO keys) for the first iterations only."""
+  config = world["config"]
+  spec = gail.GailSpec.from_config(config)
+  table = agent_tok.vocab_table(world["vocab"])
+  batch = next(iter(SceneLoader(config.gail.train_cache, 8, seed=int(config.gail.seed), device_put=False,
+                                read_threads=1, device_prefetch=0)))
+  mesh = mesh_lib.make_mesh(jax.devices()[:1])
+  fn = gail.make_iteration_fn(spec, mesh, True)
+  t = jax.device_put(table, mesh_lib.replicated(mesh))
+  b = mesh_lib.shard_batch(batch, mesh)
+  out = {}
+  for steps in (1, 2):
+    state, _ = gail.initial_state(config, spec, world["bc"], table, world["vocab"].content_hash, mesh)
+    before = jax.device_get(state)  # the stages donate the discriminator's buffers
+    new, m = fn(state, b, t, steps, False)
+    out[steps] = jax.device_get(new)
+    assert int(out[steps].step) == 1 and "disc/loss" in m and "ppo/approx_kl" not in m and "bc/loss" not in m
+    for x, y in zip(jax.tree.leaves((before.policy_params, before.policy_opt_state)),
+                    jax.tree.leaves((out[steps].policy_params, out[steps].policy_opt_state))):
+      np.testing.assert_array_equal(x, y)
+    assert not all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(before.disc_params),
+                                                         jax.tree.leaves(out[steps].disc_params)))
+  assert not all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(out[1].disc_params),
+                                                       jax.tree.leaves(out[2].disc_params)))
+  cfg = load_config(world["spec_arg"], ["gail.eval_every=0", "gail.disc_warmup_iterations=1"])
+  res = gail.train_and_evaluate(cfg, str(tmp_path / "w"), init=world["bc"])
+  rows = metrics_log.read_jsonl(str(tmp_path / "w" / "metrics.jsonl"))
+  assert res.iteration == 2 and [("bc/loss" in r, "disc/loss" in r) for r in rows] == [(False, True), (True, True)]
+
+
+def test_disc_schedule_settings_are_checked():
+  from decompgail_jax.errors import UserError
+  for ov, field in ((["gail.disc_steps=0"], "gail.disc_steps=0"),
+                    (["gail.disc_warmup_iterations=2"], "gail.disc_warmup_iterations=2"),
+                    (["gail.disc_warmup_iterations=-1"], "gail.disc_warmup_iterations=-1")):
+    config = load_config(os.path.join(ROOT, "configs/decompgail.py:x,tiny"), ov)  # tiny: 2 iterations
+    with pytest.raises(UserError, match=re.escape(field)):
+      gail.check_gail_config(config.gail)

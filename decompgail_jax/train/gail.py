@@ -225,16 +225,21 @@ def policy_update(policy_params, policy_opt_state, data: gb.SceneData, adv, ret,
   return policy_params, p_opt, metrics
 
 
-def gail_iteration(state: GailState, batch, table: agent_tok.VocabTable, *, spec: GailSpec
-                   ) -> tuple[GailState, dict]:
+def gail_iteration(state: GailState, batch, table: agent_tok.VocabTable, *, spec: GailSpec, disc_steps: int = 1,
+                   train_policy: bool = True) -> tuple[GailState, dict]:
   """One fine-tuning iteration on a batch (loader `Batch`: scene [S, ...], mask [S]): the four
-  stages in order, as one pure function (`make_iteration_fn` jits the stages separately)."""
+  stages in order, as one pure function (`make_iteration_fn` jits the stages separately).
+
+  disc_steps: discriminator updates on the batch (the rewards come from the scores before the
+  last); train_policy=False: a warm-up iteration, the discriminator alone learns."""
   k_roll, k_gp = iteration_keys(state.key, state.step)
   data = collect(state.policy_params, batch, table, k_roll, spec=spec)
-  disc_params, d_opt, adv, ret, metrics, _ = disc_update(state.disc_params, state.disc_opt_state, data, k_gp,
-                                                         spec=spec)
-  policy_params, p_opt, p_metrics = policy_update(state.policy_params, state.policy_opt_state, data, adv, ret,
-                                                  spec=spec)
+  disc_params, d_opt = state.disc_params, state.disc_opt_state
+  for _ in range(disc_steps):
+    disc_params, d_opt, adv, ret, metrics, _ = disc_update(disc_params, d_opt, data, k_gp, spec=spec)
+  policy_params, p_opt, p_metrics = state.policy_params, state.policy_opt_state, {}
+  if train_policy:
+    policy_params, p_opt, p_metrics = policy_update(policy_params, p_opt, data, adv, ret, spec=spec)
   new_state = state.replace(step=state.step + 1, policy_params=policy_params, policy_opt_state=p_opt,
                             disc_params=disc_params, disc_opt_state=d_opt)
   return new_state, {**metrics, **p_metrics}
@@ -310,8 +315,8 @@ def _limit(spec: GailSpec, mesh: jax.sharding.Mesh):
 
 
 def make_iteration_fn(spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile: bool = False):
-  """`gail_iteration` over the mesh: run(state, batch, table) -> (state, metrics), as three jitted
-  stages (collect, discriminator update, policy update).
+  """`gail_iteration` over the mesh: run(state, batch, table, disc_steps=1, train_policy=True) ->
+  (state, metrics), as three jitted stages (collect, discriminator update, policy update).
 
   Batch sharded on 'data' (S a multiple of the mesh size), state and table replicated, the
   state's params and optimizer states donated. Stages are cached per (their spec, mesh,
@@ -320,11 +325,15 @@ def make_iteration_fn(spec: GailSpec, mesh: jax.sharding.Mesh, fast_compile: boo
   steps; for smoke runs and tests)."""
   f_collect, f_disc, f_policy = _stage_fns(spec, mesh, fast_compile)
   limit = _limit(spec, mesh)
+  f_advance = jax.jit(lambda step: step + 1, out_shardings=mesh_lib.replicated(mesh))
 
-  def run(state: GailState, batch, table):
+  def run(state: GailState, batch, table, disc_steps: int = 1, train_policy: bool = True):
     data, _ = f_collect(state.policy_params, batch, table, state.key, state.step)
-    disc_params, d_opt, adv, ret, metrics, _ = f_disc(state.disc_params, state.disc_opt_state, data, state.key,
-                                                      state.step, limit)
+    disc_params, d_opt = state.disc_params, state.disc_opt_state
+    for _ in range(disc_steps):
+      disc_params, d_opt, adv, ret, metrics, _ = f_disc(disc_params, d_opt, data, state.key, state.step, limit)
+    if not train_policy:  # a warm-up iteration: the policy and its optimizer stay as they are
+      return state.replace(step=f_advance(state.step), disc_params=disc_params, disc_opt_state=d_opt), metrics
     policy_params, p_opt, step, p_metrics = f_policy(state.policy_params, state.policy_opt_state, data, adv, ret,
                                                      state.step)
     new = state.replace(step=step, policy_params=policy_params, policy_opt_state=p_opt, disc_params=disc_params,
@@ -505,9 +514,12 @@ def initial_state(config, spec: GailSpec, init: str | None, table, vocab_hash: s
 def check_gail_config(g: ml_collections.ConfigDict) -> None:
   """Impossible `gail.*` values are a one-line config error naming the field, before any work."""
   for name, low in (("num_iterations", 1), ("global_batch", 1), ("log_every", 1), ("checkpoint_every", 1),
-                    ("keep", 1), ("eval_every", 0)):
+                    ("keep", 1), ("eval_every", 0), ("disc_steps", 1), ("disc_warmup_iterations", 0)):
     if name in g and int(g[name]) < low:
       raise UserError(f"config: gail.{name}={g[name]}: must be >= {low}")
+  if int(g.get("disc_warmup_iterations", 0)) >= int(g.get("num_iterations", 1)):
+    raise UserError(f"config: gail.disc_warmup_iterations={g.disc_warmup_iterations}: must be < "
+                    f"gail.num_iterations={g.num_iterations} (the warm-up is part of the run)")
   for section in ("policy_optim", "disc_optim"):
     lr = float(g[section].learning_rate) if section in g else 1.0
     if not (lr > 0 and math.isfinite(lr)):  # NaN fails `> 0` too
@@ -562,6 +574,7 @@ def _loop(config, spec, state, table, ckpt, mesh, workdir, stop, max_iterations,
   num = int(g.num_iterations)
   end = num if max_iterations is None else min(num, it + int(max_iterations))
   step_fn = make_iteration_fn(spec, mesh, bool(g.fast_compile))
+  warmup, disc_steps = int(g.get("disc_warmup_iterations", 0)), int(g.get("disc_steps", 1))
   lcfg = config.data.loader
   loader = SceneLoader(g.train_cache, int(g.global_batch), seed=int(g.seed), train=True, device_put=False,
                        start_batch=it, read_threads=lcfg.read_threads, read_buffer=lcfg.read_buffer,
@@ -579,7 +592,7 @@ def _loop(config, spec, state, table, ckpt, mesh, workdir, stop, max_iterations,
       while it < end:
         t0 = time.perf_counter()
         batch = mesh_lib.shard_batch(next(batches), mesh)
-        state, m = step_fn(state, batch, table)
+        state, m = step_fn(state, batch, table, disc_steps, it >= warmup)
         m = {k: float(v) for k, v in jax.device_get(m).items()}
         it += 1
         _check_finite(m, it, ckpt)

@@ -62,6 +62,9 @@ def gail_section() -> ml_collections.ConfigDict:
       num_iterations=200, log_every=1, eval_every=50, eval_num_scenes=16, eval_batch=8, eval_seed=7,
       eval_threads=1,                 # eval rollout batches at once (threads; sim.batches)
       checkpoint_every=50, keep=2, progress=True, tensorboard=True,
+      # the discriminator's share: updates per iteration, and first iterations that train it alone
+      # (the policy's rewards are near-noise until it separates expert from policy samples)
+      disc_steps=1, disc_warmup_iterations=0,
       fast_compile=False,             # XLA opt level 0 for the iteration (CPU smoke runs: faster compile)
       # reward / discriminator decomposition (Table 2 ablations)
       scene_realism=True, interaction_realism=True,
