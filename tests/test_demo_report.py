@@ -74,3 +74,20 @@ def test_baseline_rows_in_order_with_finite_numbers(tmp_path):
   # every baseline is explained under the table, in the table's order
   notes = [text.index(f"- {n}: ") for n in baselines]
   assert notes == sorted(notes) and notes[0] > text.index("| Constant velocity |")
+
+
+def test_stage_times_add_up_over_sittings(tmp_path, capsys):
+  from decompgail_jax.demo import pipeline
+  path = str(tmp_path / "w" / "stage_times.json")
+  assert pipeline.stage_times(path, {"BC pretraining": 100.0, "total": 120.0}) == {
+      "BC pretraining": (100.0, 100.0), "total": (120.0, 120.0)}
+  # A resumed sitting: the rest of BC, then a fine-tune; a stage it did not run keeps its time.
+  t = pipeline.stage_times(path, {"fine-tune DecompGAIL": 30.0, "total": 35.0})
+  assert t == {"fine-tune DecompGAIL": (30.0, 30.0), "total": (155.0, 35.0), "BC pretraining": (100.0, 0.0)}
+  report.write_report(str(tmp_path / "r.md"), baselines={}, bc=_ev(0.7), runs={}, logs={}, seeds=[0], figures={},
+                      timings=t, settings={})
+  text = open(tmp_path / "r.md").read()
+  assert "- total: 155 s (this sitting 35 s)" in text and "- BC pretraining: 100 s (this sitting 0 s)" in text
+  open(path, "w").write("{not json")
+  assert pipeline.stage_times(path, {"total": 1.0}) == {"total": (1.0, 1.0)}
+  assert "unreadable stage times" in capsys.readouterr().err

@@ -181,7 +181,8 @@ def bc_first_run(tmp_path_factory):
 
 def test_second_train_bc_on_a_workdir_is_refused_then_takes_over(bc_first_run):
   workdir, first_log = bc_first_run
-  args = ["--config", os.path.join(ROOT, "configs", "bc_toy.py"), "--workdir", workdir, "train.num_steps=2", *TOY]
+  args = ["--config", os.path.join(ROOT, "configs", "bc_toy.py"), "--workdir", workdir, "--allow-config-change",
+          "train.num_steps=2", *TOY]  # one update more than the first run's: a changed setting, allowed
   with _holder(workdir) as p:
     before = _snapshot(workdir)
     line = _error_line(_bin("train_bc", *args), "train_bc")
@@ -193,6 +194,19 @@ def test_second_train_bc_on_a_workdir_is_refused_then_takes_over(bc_first_run):
   log = (workdir / "metrics.jsonl").read_bytes()
   assert log.startswith(first_log) and len(log) > len(first_log)
   assert [json.loads(x)["step"] for x in log.splitlines()][-1] == 2
+
+
+def test_resume_with_another_learning_rate_is_refused(bc_first_run):
+  workdir, _ = bc_first_run
+  before = _snapshot(workdir)
+  r = _bin("train_bc", "--config", os.path.join(ROOT, "configs", "bc_toy.py"), "--workdir", workdir,
+           "train.learning_rate=0.01", "train.num_steps=5", *TOY)
+  line = _error_line(r, "train_bc")
+  assert line.startswith(f"train_bc: error: {workdir}: the checkpoint was trained with other settings (")
+  assert "train.learning_rate: 0.0005 -> 0.01" in line and line.endswith("or --allow-config-change to continue anyway")
+  after = _snapshot(workdir)
+  assert after.pop("./.lock") != before.pop("./.lock")  # the refused run held the lock (its record is new)
+  assert after == before
 
 
 def _preprocess_args(tmp_path):

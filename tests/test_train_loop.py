@@ -144,3 +144,20 @@ def test_cli_sigterm_saves_checkpoint(tmp_path):
   ckpt.close()
   last_logged = metrics_log.read_jsonl(str(log))[-1]["step"]
   assert len(steps) == 1 and steps[0] >= 1 and steps[0] == last_logged
+
+
+def test_resume_with_other_settings_is_refused_unless_allowed(tmp_path, capsys):
+  from decompgail_jax.errors import UserError
+  mesh = mesh_lib.make_mesh(jax.devices()[:1])
+  work = str(tmp_path / "w")
+  assert bc.train_and_evaluate(_config(eval_every=0), work, mesh=mesh, stop=StopAt(2)).update == 2
+  with pytest.raises(UserError, match=r"trained with other settings \(train\.learning_rate: 0\.0005 -> 0\.001; "
+                                      r"train\.num_steps: 4 -> 6\).*--allow-config-change"):
+    bc.train_and_evaluate(_config(eval_every=0, learning_rate=1e-3, num_steps=6), work, mesh=mesh)
+  # Operational fields (cadence, progress) may change: the run resumes.
+  assert bc.train_and_evaluate(_config(eval_every=0, log_every=2, progress=False), work, mesh=mesh,
+                               stop=StopAt(1)).update == 3
+  assert "changed settings" not in capsys.readouterr().err
+  res = bc.train_and_evaluate(_config(eval_every=0, learning_rate=1e-3), work, mesh=mesh, allow_config_change=True)
+  assert res.update == 4
+  assert "train_bc: resumed with changed settings: train.learning_rate: 0.0005 -> 0.001" in capsys.readouterr().err

@@ -169,13 +169,14 @@ def _study(argv, cfg, bc_cfg, seeds, paths, caches, ahead, timings, timed, t_all
                 {**bc_source, "iterations": int(cfg.gail_iterations)})
     figures.update(timed("figures", pl.render_score_figures, npz, paths["val"], fig_dir))
   timings["total"] = time.time() - t_all
+  timings = pl.stage_times(os.path.join(cfg.workdir, "stage_times.json"), timings)
   settings = {"argv": ["bin/demo"] + list(argv), "seeds": seeds, "validation scenes": len(ids),
               "rollouts per scene": int(cfg.num_rollouts), "BC": (f"shipped {cfg.bc_init}" if cfg.bc_init else f"{int(cfg.bc_steps)} updates here"),
               "fine-tune iterations": int(cfg.gail_iterations), "tracks per scene (max)": int(cfg.max_tracks)}
   out = report.write_report(os.path.join(cfg.workdir, "report.md"), baselines=baselines, bc=bc_eval, runs=runs,
                             logs=logs, seeds=seeds, figures=figures, timings=timings, settings=settings,
                             seed_logs=seed_logs)
-  pl.log(f"report: {out} ({timings['total']:.0f} s in all)")
+  pl.log(f"report: {out} ({timings['total'][1]:.0f} s in this sitting)")
   with open(out) as f:
     text = f.read()
   start = text.find("## Realism")

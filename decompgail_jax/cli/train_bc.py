@@ -5,7 +5,8 @@
 Overrides address the config tree, e.g. `train.num_steps=2000 train.global_batch=32`. Multi-process
 jobs (JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID, or SLURM / Open MPI) are
 initialised automatically; every process runs the same command. SIGTERM / SIGINT save a checkpoint
-and exit with 128 + signal; rerunning the same command resumes.
+and exit with 128 + signal; rerunning the same command resumes (with other training settings only
+under --allow-config-change).
 """
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ def main(argv: Sequence[str] | None) -> int:
   p = make_parser("train_bc", "BC pretraining of the motion-token policy")
   p.add_argument("--config", required=True, help="configs/FILE.py[:ARG]")
   p.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, tb/)")
+  p.add_argument("--allow-config-change", action="store_true",
+                 help="resume even though training settings (learning rate, steps, batch, ...) differ from the checkpoint's")
   p.add_argument("overrides", nargs="*", help="config overrides key=value")
   args = p.parse_args(argv)
   setup_logging()
@@ -29,7 +32,7 @@ def main(argv: Sequence[str] | None) -> int:
   from decompgail_jax.train import bc
 
   config = load_config(args.config, args.overrides)
-  result = bc.train_and_evaluate(config, args.workdir)
+  result = bc.train_and_evaluate(config, args.workdir, allow_config_change=args.allow_config_change)
   m = result.last_metrics
   summary = " ".join(f"{k}={m[k]:.4g}" for k in ("loss", "accuracy", "val_loss", "val_accuracy") if k in m)
   print(f"train_bc: update {result.update}/{config.train.num_steps} {summary} best_step={result.best_step} "

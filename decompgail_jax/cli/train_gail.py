@@ -5,7 +5,8 @@
 `--init` is a bin/train_bc workdir (its `gail.init_step` checkpoint, "best" by default, is
 restored); it is ignored when DIR already holds a GAIL checkpoint (the run resumes exactly).
 Overrides address the config tree, e.g. `gail.num_iterations=500 gail.scene_realism=False`.
-SIGTERM / SIGINT save a checkpoint and exit with 128 + signal.
+SIGTERM / SIGINT save a checkpoint and exit with 128 + signal. A resume under other training settings
+than the checkpoint's is refused unless --allow-config-change.
 """
 from __future__ import annotations
 
@@ -20,6 +21,8 @@ def main(argv: Sequence[str] | None) -> int:
   p.add_argument("--config", required=True, help="configs/FILE.py[:ARG]")
   p.add_argument("--init", default=None, help="BC workdir to start from (not needed to resume)")
   p.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, tb/)")
+  p.add_argument("--allow-config-change", action="store_true",
+                 help="resume even though training settings (learning rate, steps, batch, ...) differ from the checkpoint's")
   p.add_argument("overrides", nargs="*", help="config overrides key=value")
   args = p.parse_args(argv)
   setup_logging()
@@ -31,7 +34,8 @@ def main(argv: Sequence[str] | None) -> int:
   mesh_lib.maybe_initialize_distributed()
   from decompgail_jax.train import gail
 
-  result = gail.train_and_evaluate(config, args.workdir, init=args.init)
+  result = gail.train_and_evaluate(config, args.workdir, init=args.init,
+                                  allow_config_change=args.allow_config_change)
   m = result.last_metrics
   keys = ("disc/loss", "disc/policy_score_mean", "reward/mean", "bc/loss", "eval/metametric")
   summary = " ".join(f"{k}={m[k]:.4g}" for k in keys if k in m)

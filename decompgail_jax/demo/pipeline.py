@@ -37,6 +37,23 @@ def _write_json(path: str, obj) -> None:
   os.replace(tmp, path)
 
 
+def stage_times(path: str, sitting: dict[str, float]) -> dict[str, tuple[float, float]]:
+  """{stage: (seconds over every sitting of this workdir, seconds in this one)}: a resumed demo
+  adds the rest of an interrupted stage's work, a rerun of a finished one its few seconds of reuse,
+  so the report keeps the time the work took. The running totals live in `path` (JSON, atomic)."""
+  past = {}
+  if os.path.exists(path):
+    try:
+      with open(path) as f:
+        past = {str(k): float(v) for k, v in json.load(f).items()}
+    except (OSError, ValueError, TypeError, AttributeError):
+      log(f"{path}: unreadable stage times; starting them again")
+  total = {k: past.get(k, 0.0) + float(sitting.get(k, 0.0)) for k in {**past, **sitting}}
+  _write_json(path, total)
+  order = list(sitting) + [k for k in past if k not in sitting]
+  return {k: (total[k], float(sitting.get(k, 0.0))) for k in order}
+
+
 def default_vocab_path() -> str:
   """The committed default vocabulary, built from the synthetic training split (bin/build_vocab)."""
   import importlib.resources

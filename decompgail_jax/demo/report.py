@@ -91,7 +91,7 @@ BASELINE_NOTES = {
 
 def write_report(path: str, *, baselines: Mapping[str, dict], bc: dict, runs: Mapping[str, Sequence[dict]],
                  logs: Mapping[str, Sequence[dict]], seeds: Sequence[int], figures: Mapping[str, str],
-                 timings: Mapping[str, float], settings: Mapping[str, object],
+                 timings: Mapping[str, float | tuple[float, float]], settings: Mapping[str, object],
                  seed_logs: Mapping[str, Sequence[Sequence[dict]]] | None = None) -> str:
   """Writes the report; table rows: the baselines in their given order (bin/demo: `pipeline.BASELINES`),
   BC, then the fine-tuned methods."""
@@ -132,7 +132,11 @@ def write_report(path: str, *, baselines: Mapping[str, dict], bc: dict, runs: Ma
             "realism I_t^ij with the ego.", "", f"![realism]({rel(figures['realism'])})", ""]
   out += ["## What the numbers support", "", claims_paragraph(bc, runs, logs, seeds, seed_logs), "",
           "## Time on this machine", ""]
-  out += [f"- {k}: {v:.0f} s" for k, v in timings.items()]
+  if any(isinstance(v, tuple) for v in timings.values()):
+    out += ["Over every sitting of this workdir (a rerun reuses finished stages; the second number is this "
+            "sitting's):", ""]
+  out += [f"- {k}: {v[0]:.0f} s (this sitting {v[1]:.0f} s)" if isinstance(v, tuple) else f"- {k}: {v:.0f} s"
+          for k, v in timings.items()]
   out.append("")
   tmp = f"{path}.tmp-{os.getpid()}"
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

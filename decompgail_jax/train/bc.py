@@ -13,6 +13,7 @@ import functools
 import logging
 import math
 import signal
+import sys
 import threading
 from typing import Any, Callable
 
@@ -24,7 +25,7 @@ import optax
 
 from decompgail_jax.errors import UserError
 from decompgail_jax.train import checkpointing, mesh as mesh_lib, metrics_log, optim, state as state_lib
-from decompgail_jax.train import workdir_lock
+from decompgail_jax.train import resume_guard, workdir_lock
 from decompgail_jax.train.task import BCTask, DataSpec, TokenPredictions, make_task
 
 _log = logging.getLogger(__name__)
@@ -277,18 +278,21 @@ def check_train_config(cfg: ml_collections.ConfigDict) -> None:
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: BCTask | None = None,
-                       mesh: jax.sharding.Mesh | None = None, stop: StopSignals | None = None) -> TrainResult:
+                       mesh: jax.sharding.Mesh | None = None, stop: StopSignals | None = None,
+                       allow_config_change: bool = False) -> TrainResult:
   """Trains (or resumes) BC in `workdir`: checkpoints, metrics.jsonl, tb/ and a progress bar.
 
-  One run per workdir (`workdir_lock`: a second one is a one-line error); the first JAX process
-  holds the lock for all of them."""
+  A resume under other training settings than the checkpoint's is a one-line error unless
+  `allow_config_change` (`resume_guard`). One run per workdir (`workdir_lock`: a second one is a
+  one-line error); the first JAX process holds the lock for all of them."""
   check_train_config(config.train)
   with workdir_lock.locked(workdir, enabled=jax.process_index() == 0):
-    return _train_and_evaluate(config, workdir, task, mesh, stop)
+    return _train_and_evaluate(config, workdir, task, mesh, stop, allow_config_change)
 
 
 def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: BCTask | None,
-                        mesh: jax.sharding.Mesh | None, stop: StopSignals | None) -> TrainResult:
+                        mesh: jax.sharding.Mesh | None, stop: StopSignals | None,
+                        allow_config_change: bool = False) -> TrainResult:
   cfg = config.train
   mesh = mesh_lib.make_mesh() if mesh is None else mesh
   accum = int(cfg.grad_accum_steps)
@@ -307,7 +311,11 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: B
                                     best_mode=cfg.best_mode, async_save=cfg.async_checkpoint)
   latest = ckpt.latest_step()
   if latest is not None:
+    changes = resume_guard.check_resume(ckpt.read_config(latest), config, resume_guard.BC_FREE,
+                                        allow=allow_config_change, where=workdir)
     state = ckpt.restore(latest, abstract, vocab_hash=task.vocab_hash)
+    if changes and jax.process_index() == 0:
+      print(f"train_bc: resumed with changed settings: {'; '.join(changes)}", file=sys.stderr)
     _log.info("resumed from %s/%d", ckpt.directory, latest)
   elif cfg.get("init_checkpoint"):
     state = _warm_start(cfg, task, tx, key, abstract)

@@ -28,6 +28,7 @@ import functools
 import logging
 import math
 import signal
+import sys
 import time
 from typing import Any
 
@@ -52,7 +53,7 @@ from decompgail_jax.sim.config import RolloutConfig
 from decompgail_jax.tokens import agent as agent_tok
 from decompgail_jax.tokens import map as map_tok
 from decompgail_jax.train import checkpointing, mesh as mesh_lib, metrics_log, optim
-from decompgail_jax.train import workdir_lock
+from decompgail_jax.train import resume_guard, workdir_lock
 from decompgail_jax.train.bc import StopSignals, TrainingDivergedError
 from decompgail_jax.train.gail_config import GailLossConfig
 from decompgail_jax.xla_options import compiler_options, rollout_compiler_options
@@ -528,18 +529,22 @@ def check_gail_config(g: ml_collections.ConfigDict) -> None:
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, init: str | None = None,
                        mesh: jax.sharding.Mesh | None = None, stop: StopSignals | None = None,
-                       max_iterations: int | None = None, desc: str = "gail") -> GailResult:
+                       max_iterations: int | None = None, desc: str = "gail",
+                       allow_config_change: bool = False) -> GailResult:
   """Fine-tunes (or resumes) in `workdir`: checkpoints, metrics.jsonl, tb/ and a progress bar (`desc`).
 
   init: a BC workdir / checkpoint dir (needed unless `workdir` already has a checkpoint, which
   wins). max_iterations: stop (with a checkpoint) after this many iterations of this call.
-  One run per workdir (`workdir_lock`, held by the first JAX process)."""
+  A resume under other training settings than the checkpoint's is a one-line error unless
+  `allow_config_change` (`resume_guard`). One run per workdir (`workdir_lock`, held by the first
+  JAX process)."""
   check_gail_config(config.gail)
   with workdir_lock.locked(workdir, enabled=jax.process_index() == 0):
-    return _train_and_evaluate(config, workdir, init, mesh, stop, max_iterations, desc)
+    return _train_and_evaluate(config, workdir, init, mesh, stop, max_iterations, desc, allow_config_change)
 
 
-def _train_and_evaluate(config, workdir, init, mesh, stop, max_iterations, desc) -> GailResult:
+def _train_and_evaluate(config, workdir, init, mesh, stop, max_iterations, desc,
+                        allow_config_change=False) -> GailResult:
   from decompgail_jax.data.loader import SceneLoader
   from decompgail_jax.train.smart_task import load_vocabulary
 
@@ -556,8 +561,12 @@ def _train_and_evaluate(config, workdir, init, mesh, stop, max_iterations, desc)
   try:
     latest = ckpt.latest_step()
     if latest is not None:
+      changes = resume_guard.check_resume(ckpt.read_config(latest), config, resume_guard.GAIL_FREE,
+                                          allow=allow_config_change, where=workdir)
       _, abstract = initial_state(config, spec, None, table, vocab.content_hash, mesh)
       state = ckpt.restore(latest, abstract, vocab_hash=vocab.content_hash)
+      if changes and jax.process_index() == 0:
+        print(f"train_gail: resumed with changed settings: {'; '.join(changes)}", file=sys.stderr)
       _log.info("resumed from %s/%d", ckpt.directory, latest)
     else:
       if not init:
