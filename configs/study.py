@@ -55,16 +55,19 @@ def get_config(arg=None):
   c.main_seeds = [0, 1, 2]
   c.ablation_seeds = [0]
   c.gail_batch = 4
-  c.gail_iterations = 80
+  c.gail_iterations = 100          # 20 discriminator warm-up iterations, then 80 that train the policy too
   c.gail_eval_every = 10           # the curves: meta-metric and collisions during fine-tuning
   c.gail_eval_scenes = 8
   c.disc_runtime_k = True
   # Training rollouts sample as the evaluation does (top-k, renormalised; PPO's log-probs are that
   # distribution's), the curves use the evaluation sampler too, and the BC term tokenizes as the shipped
   # BC was trained (noisy, k 16): without it the term pulls the policy back to plain teacher forcing
-  # (docs/study/diagnosis.md).
+  # (docs/study/diagnosis.md). The discriminator learns first and faster (warm-up, lr 1e-3, 2 steps
+  # per iteration): at the paper's settings its scores still separated expert from policy by ~0.01 after 24
+  # iterations of 4 scenes, a reward PPO cannot learn from.
   c.gail_overrides = ["rollout.distribution=top_k", f"rollout.top_k={c.top_k}", f"eval_rollout.top_k={c.top_k}",
-                     "gail.bc_token_noise_k=16"]
+                     "gail.bc_token_noise_k=16", "gail.disc_warmup_iterations=20", "gail.disc_steps=2",
+                     "gail.disc_optim.learning_rate=1e-3"]
   c.figure_scenes = 2
   if smoke:
     c.workdir = "runs/study_smoke"
@@ -98,7 +101,7 @@ def get_config(arg=None):
     c.gail_eval_every = 1
     c.gail_eval_scenes = 1
     c.gail_overrides = c.gail_overrides + [
-        "gail.fast_compile=True", "gail.progress=False", "gail.tensorboard=False", "rollout.num_rollouts=1",
+        "gail.disc_warmup_iterations=1", "gail.fast_compile=True", "gail.progress=False", "gail.tensorboard=False", "rollout.num_rollouts=1",
         "eval_rollout.num_rollouts=2", "disc.num_temporal_layers=1", "disc.num_map_layers=1", "disc.num_blocks=1"]
     c.figure_scenes = 1
   return c
