@@ -80,9 +80,11 @@ def get_config(arg=None):
   # Optimised XLA for the iteration: level 0 (gail.fast_compile) compiles its three stages somewhat
   # faster but makes every iteration slower, a net loss on 2 CPU cores after a few iterations.
   # Training rollouts sample as the evaluation does (PPO's log-probs are that top-k distribution's); the
-  # BC term tokenizes as the shipped BC was trained (noisy, k 16; docs/study/diagnosis.md).
+  # BC term tokenizes as the shipped BC was trained (noisy, k 16), and the discriminator learns first
+  # and faster, as in configs/study.py (docs/study/diagnosis.md).
   c.gail_overrides = ["rollout.distribution=top_k", f"rollout.top_k={c.top_k}", f"eval_rollout.top_k={c.top_k}",
-                     "gail.bc_token_noise_k=16"]
+                     "gail.bc_token_noise_k=16", "gail.disc_steps=2", "gail.disc_optim.learning_rate=1e-3",
+                     f"gail.disc_warmup_iterations={0 if quick else 4}"]
   # The discriminator's neighbour count applied at run time (disc.runtime_k): PS-GAIL (5) and PS-GAIL
   # (all) then share one compiled discriminator stage (one compile fewer; PS-GAIL (5) computes the
   # all-agents set, masked to its 5 nearest).
