@@ -1,1 +1,2 @@
-"""Benchmarks run by `bin/benchmark NAME`: each module has `main(argv) -> int`."""
+"""Benchmarks run by `bin/benchmark NAME` (outside the library: nothing in decompgail_jax imports them):
+each module has `main(argv) -> int`."""

@@ -12,7 +12,7 @@ def run(code: str, args: list, what: str, env: dict | None = None) -> dict:
   """`python -c code *args` from the repository root; `env` (default: this process's) without
   JAX_COMPILATION_CACHE_DIR. Returns the parsed RESULT line; SystemExit naming `what` if the child
   fails or prints none."""
-  root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository root: `benchmarks` imports there
   env = {k: v for k, v in (os.environ if env is None else env).items() if k != "JAX_COMPILATION_CACHE_DIR"}
   out = subprocess.run([sys.executable, "-c", code, *map(str, args)], cwd=root, env=env,
                        capture_output=True, text=True, check=False)

@@ -15,7 +15,7 @@ import argparse
 import os
 import time
 
-from decompgail_jax.benchmarks import _fresh_process as fresh_process
+from benchmarks import _fresh_process as fresh_process
 
 _CHILD = """
 import json, sys, time

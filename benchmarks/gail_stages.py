@@ -15,13 +15,13 @@ import argparse
 import os
 import time
 
-from decompgail_jax.benchmarks import _fresh_process as fresh_process
+from benchmarks import _fresh_process as fresh_process
 
 _CHILD = """
 import json, sys
 import jax
 jax.config.update("jax_enable_compilation_cache", False)
-from decompgail_jax.benchmarks.gail_stages import bench
+from benchmarks.gail_stages import bench
 print("RESULT " + json.dumps(bench(sys.argv[1], int(sys.argv[2]))), flush=True)
 """
 

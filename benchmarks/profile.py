@@ -97,11 +97,11 @@ def group(times: collections.Counter, scopes: dict[str, str], depth: int) -> col
 def _program(args):
   """(compiled, run(): one call, blocked) for the chosen program."""
   if args.program == "rollout":
-    from decompgail_jax.benchmarks.rollout import build
+    from benchmarks.rollout import build
     fn, call_args, _ = build(args.preset, args.agents, args.rollouts, 1, args.map_tokens)
     compiled = fn.lower(*call_args).compile()
     return compiled, lambda: jax.block_until_ready(compiled(*call_args))
-  from decompgail_jax.benchmarks.train_step import build
+  from benchmarks.train_step import build
   step, state, data = build(args.preset, args.agents, args.map_tokens)
   compiled = step.lower(state, data).compile()
   box = [state]

@@ -31,7 +31,7 @@ import time
 import jax
 import numpy as np
 
-from decompgail_jax.benchmarks.jaxpr_flops import dot_flops_of, format_rows, isolated_dot_seconds, jaxpr_dots
+from benchmarks.jaxpr_flops import dot_flops_of, format_rows, isolated_dot_seconds, jaxpr_dots
 
 CATK_TINY_32_ROLLOUTS_S = 55.0  # CAT-K SMART-tiny, 32 sequential rollouts, 50 agents, 2121 map tokens, 2 cores
 CATK_AGENTS = 50
@@ -130,7 +130,7 @@ def main(argv=None) -> int:
     p.error(f"--threads: {a.threads!r} is not a comma list of integers")
   if any(t < 1 for t in threads):
     p.error(f"--threads: counts must be >= 1, got {a.threads!r}")
-  from decompgail_jax.benchmarks.roofline import gemm_peak_gflops
+  from benchmarks.roofline import gemm_peak_gflops
   peak = gemm_peak_gflops()
   print(f"gemm_peak_gflops={peak:.0f} (a jitted 2048x2048 f32 matmul: this machine's scale)", flush=True)
   print(f"devices: {jax.device_count()} x {jax.devices()[0].platform}; rollouts={a.rollouts} scenes={a.scenes} "

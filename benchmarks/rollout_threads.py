@@ -20,7 +20,7 @@ import jax
 
 
 def main(argv=None) -> int:
-  from decompgail_jax.benchmarks.rollout import _scenes
+  from benchmarks.rollout import _scenes
   from decompgail_jax.data.loader import stack_scenes
   from decompgail_jax.sim import fixtures
   from decompgail_jax.sim.batches import map_batches

@@ -28,7 +28,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from decompgail_jax.benchmarks.jaxpr_flops import dot_flops_of, format_rows, isolated_dot_seconds, jaxpr_dots
+from benchmarks.jaxpr_flops import dot_flops_of, format_rows, isolated_dot_seconds, jaxpr_dots
 from decompgail_jax.data.loader import Batch, stack_scenes
 from decompgail_jax.data.scene import dummy_scene
 from decompgail_jax.models.presets import model_config
@@ -125,7 +125,7 @@ def main(argv=None) -> int:
   prngs = args.dropout_prng.split(",") if args.dropout_prng else [None]
   if bad := [x for x in prngs if x is not None and x not in smart_task.DROPOUT_PRNGS]:
     p.error(f"--dropout-prng: unknown {bad} (choose from {', '.join(smart_task.DROPOUT_PRNGS)})")
-  from decompgail_jax.benchmarks.roofline import gemm_peak_gflops
+  from benchmarks.roofline import gemm_peak_gflops
   peak = gemm_peak_gflops()
   print(f"gemm_peak_gflops={peak:.0f} (a jitted 2048x2048 f32 matmul: this machine's scale)", flush=True)
   print(f"# {mesh_lib.describe()}; map tokens {args.map_tokens}; vocab {args.vocab_size}")

@@ -22,22 +22,22 @@ import os
 import re
 import time
 
-from decompgail_jax.benchmarks import _fresh_process as fresh_process
+from benchmarks import _fresh_process as fresh_process
 
 _CHILD = """
 import json, sys
 import jax
 jax.config.update("jax_enable_compilation_cache", False)
-from decompgail_jax.benchmarks.xla_level import collect_bench
+from benchmarks.xla_level import collect_bench
 program, preset, agents, map_tokens, batch, rollouts, steps = sys.argv[1], sys.argv[2], *map(int, sys.argv[3:])
 if program == "bc_step":
-  from decompgail_jax.benchmarks.train_step import bench
+  from benchmarks.train_step import bench
   r = bench(preset, agents, map_tokens, batch, steps, 2048)
   out = {"compile_s": r["compile_s"], "run_s": r["step_s"]}
 elif program == "collect":
   out = collect_bench()
 else:
-  from decompgail_jax.benchmarks.rollout import bench_one
+  from benchmarks.rollout import bench_one
   r = bench_one(preset, agents, rollouts, 2, map_tokens, 2048, 2)
   out = {"compile_s": r["compile_s"], "run_s": r["run_s"]}
 print("RESULT " + json.dumps(out), flush=True)
@@ -48,7 +48,7 @@ def collect_bench() -> dict:
   """Compile and best-of-2 run seconds of the quick demo's DecompGAIL collect stage (in this process)."""
   import jax
   import jax.numpy as jnp
-  from decompgail_jax.benchmarks.gail_stages import dummy_batch
+  from benchmarks.gail_stages import dummy_batch
   from decompgail_jax.configlib import load_config
   from decompgail_jax.demo import pipeline as pl
   from decompgail_jax.train import gail, mesh as mesh_lib

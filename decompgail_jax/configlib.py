@@ -1,4 +1,7 @@
-"""Loading `ml_collections` config files: `path/to/file.py[:arg]` plus `key=value` overrides."""
+"""Loading `ml_collections` config files: `path/to/file.py[:arg]` plus `key=value` overrides.
+
+`configs/NAME.py` (or a bare `NAME.py`) names the repository's top-level configs/ folder from any
+working directory (`config_file`)."""
 from __future__ import annotations
 
 import ast
@@ -10,16 +13,32 @@ import ml_collections
 
 from decompgail_jax.errors import UserError
 
+# The top-level configs/ of the checkout this package is imported from (next to bin/ and tests/).
+CONFIGS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+
+
+def config_file(path: str) -> str:
+  """The file a config spec's path (the part before `:ARG`) names: `path` itself if it is a file
+  (relative to the working directory, or absolute); else, for `configs/NAME.py` or a bare `NAME.py`,
+  `CONFIGS_DIR/NAME.py`. Neither is a one-line `UserError` naming `path`."""
+  if os.path.isfile(path):
+    return path
+  head, name = os.path.split(os.path.normpath(path))
+  if head in ("", "configs") and name.endswith(".py") and os.path.isfile(os.path.join(CONFIGS_DIR, name)):
+    return os.path.join(CONFIGS_DIR, name)
+  raise UserError(f"{path}: config file not found")
+
 
 def load_config(spec: str, overrides: Sequence[str] = ()) -> ml_collections.ConfigDict:
-  """Loads `FILE.py[:ARG]` by calling its `get_config(ARG)`, then applies `a.b=value` overrides.
+  """Loads `FILE.py[:ARG]` (found by `config_file`) by calling its `get_config(ARG)`, then applies
+  `a.b=value` overrides.
 
-  The result is locked: an override of a key that does not exist is a one-line `UserError`.
+  The result is locked: an override of a key that does not exist is a one-line `UserError`. Errors
+  name the path as given.
   """
   path, _, arg = spec.partition(":")
-  if not os.path.isfile(path):
-    raise UserError(f"{path}: config file not found")
-  mod_spec = importlib.util.spec_from_file_location(f"_config_{abs(hash(path))}", path)
+  file = config_file(path)
+  mod_spec = importlib.util.spec_from_file_location(f"_config_{abs(hash(file))}", file)
   mod = importlib.util.module_from_spec(mod_spec)
   try:
     mod_spec.loader.exec_module(mod)

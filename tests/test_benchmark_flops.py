@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from decompgail_jax.benchmarks.jaxpr_flops import dot_flops
+from benchmarks.jaxpr_flops import dot_flops
 
 M, K, N = 6, 5, 7
 
@@ -89,7 +89,7 @@ def test_scanned_flax_layers_by_scope():
 
 
 def test_isolated_dot_seconds_counts_each_shape_times_its_runs():
-  from decompgail_jax.benchmarks.jaxpr_flops import format_rows, isolated_dot_seconds, program_dots
+  from benchmarks.jaxpr_flops import format_rows, isolated_dot_seconds, program_dots
 
   w, v = jnp.ones((K, K)), jnp.ones((K, N))
 

@@ -9,7 +9,7 @@ import re
 import jax
 import jax.numpy as jnp
 
-from decompgail_jax.benchmarks import profile
+from benchmarks import profile
 
 HLO = '''HloModule m
 

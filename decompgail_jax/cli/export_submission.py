@@ -26,7 +26,7 @@ from decompgail_jax.configlib import load_config
 from decompgail_jax.data.scenario import read_scenarios
 from decompgail_jax.errors import UserError
 
-DEFAULT_CONFIG = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "configs", "submission.py"))
+DEFAULT_CONFIG = "configs/submission.py"  # from any working directory: load_config finds it (configlib.config_file)
 
 
 def scenario_files(patterns) -> list[str]:

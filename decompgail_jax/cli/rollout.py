@@ -29,11 +29,9 @@ import numpy as np
 from tqdm import tqdm
 
 from decompgail_jax.cli.common import make_parser, run
+from decompgail_jax.cli.export_submission import DEFAULT_CONFIG as DEFAULT_METADATA, scenario_files
 from decompgail_jax.errors import UserError
 from decompgail_jax.xla_options import rollout_compiler_options
-
-DEFAULT_METADATA = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "configs",
-                                                 "submission.py"))
 
 
 def _parse(argv):
@@ -191,7 +189,6 @@ def main(argv) -> int:
   import jax
 
   from decompgail_jax import submission
-  from decompgail_jax.cli.export_submission import scenario_files
   from decompgail_jax.data.loader import data_mesh, empty_scene_like, stack_scenes
   from decompgail_jax.data.preprocess import count_records, scene_from_scenario
   from decompgail_jax.data.scenario import read_scenarios
