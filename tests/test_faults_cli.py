@@ -79,7 +79,8 @@ def fake_root(tmp_path_factory):
     (root / "bin" / n).parent.mkdir(exist_ok=True)
     (root / "bin" / n).write_bytes(open(os.path.join(BIN, n), "rb").read())
     os.chmod(root / "bin" / n, 0o755)
-  os.symlink(os.path.join(ROOT, "decompgail_jax"), root / "decompgail_jax")
+  for d in ("decompgail_jax", "benchmarks", "configs"):
+    os.symlink(os.path.join(ROOT, d), root / d)
   py = root / ".venv" / "bin" / "python"
   py.write_text(f'#!/usr/bin/env bash\ncase " $* " in *" pip "*) echo "pip refused in the --help test" >&2; '
                 f'exit 97 ;; esac\nexec "{sys.executable}" "$@"\n')

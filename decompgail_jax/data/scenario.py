@@ -174,16 +174,12 @@ class Scenario:
             + int(self.stop_signs.feature_id.shape[0]))
 
 
-def _empty_polylines() -> dict:
-  return dict(ids=[], types=[], speed=[], pts=[])
-
-
-def _finish_polylines(acc: dict) -> Polylines:
-  counts = np.asarray([len(p) for p in acc["pts"]], np.int64)
+def _finish_polylines(ids, types, speed, pts) -> Polylines:
+  counts = np.asarray([len(p) for p in pts], np.int64)
   start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64) if len(counts) else np.zeros(0, np.int64)
-  xyz = (np.concatenate([p for p in acc["pts"] if len(p)], 0) if counts.sum() else np.zeros((0, 3)))
-  return Polylines(feature_id=np.asarray(acc["ids"], np.int64), feature_type=np.asarray(acc["types"], np.int32),
-                   speed_limit_mph=np.asarray(acc["speed"], np.float32), start=start, count=counts,
+  xyz = (np.concatenate([p for p in pts if len(p)], 0) if counts.sum() else np.zeros((0, 3)))
+  return Polylines(feature_id=np.asarray(ids, np.int64), feature_type=np.asarray(types, np.int32),
+                   speed_limit_mph=np.asarray(speed, np.float32), start=start, count=counts,
                    xyz=np.asarray(xyz, np.float64).reshape(-1, 3),
                    point_feature=np.repeat(np.arange(len(counts), dtype=np.int32), counts))
 
@@ -203,28 +199,69 @@ def parse_scenario(proto_or_bytes, source: str = "<scenario>") -> Scenario:
   scenario that cannot be used: no tracks, tracks of unequal length, a bad current index or SDC index,
   a NaN / inf value (`check_finite`).
   """
-  from waymo_open_dataset.protos import scenario_pb2
-
-  if isinstance(proto_or_bytes, (bytes, bytearray, memoryview)):
-    sc = scenario_pb2.Scenario()
-    try:
-      sc.ParseFromString(bytes(proto_or_bytes))
-    except Exception as e:  # protobuf's DecodeError
-      raise ScenarioError(f"{source}: not a Scenario proto ({e})") from None
-  else:
-    sc = proto_or_bytes
+  sc = _decode(proto_or_bytes, source)
   sid = sc.scenario_id or "<no id>"
   where = f"{source}: scenario {sid}"
   if not sc.scenario_id:
     raise ScenarioError(f"{source}: field scenario_id is empty")
   if len(sc.tracks) == 0:
     raise ScenarioError(f"{where}: field tracks is empty")
+  tracks = _parse_tracks(sc, where)
+  feats = _features_by_kind(sc.map_features)
+  lanes, lane_graph = _parse_lanes(feats["lane"])
+  out = Scenario(
+      scenario_id=sc.scenario_id,
+      timestamps_seconds=np.asarray(sc.timestamps_seconds, np.float64),
+      current_time_index=int(sc.current_time_index),
+      sdc_track_index=int(sc.sdc_track_index),
+      tracks=tracks,
+      lanes=lanes,
+      lane_graph=lane_graph,
+      road_lines=_parse_polylines(feats["road_line"], "road_line"),
+      road_edges=_parse_polylines(feats["road_edge"], "road_edge"),
+      crosswalks=_parse_polylines(feats["crosswalk"], "crosswalk"),
+      speed_bumps=_parse_polylines(feats["speed_bump"], "speed_bump"),
+      driveways=_parse_polylines(feats["driveway"], "driveway"),
+      stop_signs=_parse_stop_signs(feats["stop_sign"]),
+      dynamic_map_states=_parse_dynamic_map_states(sc.dynamic_map_states),
+  )
+  check_finite(out, where)
+  return out
+
+
+def _decode(proto_or_bytes, source: str):
+  """The Scenario proto itself, or the one parsed from serialized bytes."""
+  from waymo_open_dataset.protos import scenario_pb2
+
+  if not isinstance(proto_or_bytes, (bytes, bytearray, memoryview)):
+    return proto_or_bytes
+  sc = scenario_pb2.Scenario()
+  try:
+    sc.ParseFromString(bytes(proto_or_bytes))
+  except Exception as e:  # protobuf's DecodeError
+    raise ScenarioError(f"{source}: not a Scenario proto ({e})") from None
+  return sc
+
+
+def _parse_tracks(sc, where: str) -> Tracks:
+  """The tracks of a scenario with at least one track; checks run in the order their errors are reported."""
   T = len(sc.tracks[0].states)
   A = len(sc.tracks)
+  arr, valid = _track_states(sc.tracks, T, where)
+  if not 0 <= sc.current_time_index < T:
+    raise ScenarioError(f"{where}: field current_time_index={sc.current_time_index} outside [0, {T})")
+  if not 0 <= sc.sdc_track_index < A:
+    raise ScenarioError(f"{where}: field sdc_track_index={sc.sdc_track_index} outside [0, {A})")
+  return Tracks(**arr, valid=valid, **_track_roles(sc, where))
+
+
+def _track_states(tracks, T: int, where: str):
+  """({x, y, z, heading, vx, vy, length, width, height}: f64 [A, T], valid: bool [A, T]) of all tracks."""
+  A = len(tracks)
   arr = {k: np.zeros((A, T), np.float64) for k in
          ("x", "y", "z", "heading", "vx", "vy", "length", "width", "height")}
   valid = np.zeros((A, T), bool)
-  for a, tr in enumerate(sc.tracks):
+  for a, tr in enumerate(tracks):
     if len(tr.states) != T:
       raise ScenarioError(f"{where}: tracks[{a}].states has {len(tr.states)} steps, tracks[0] has {T}")
     for t, s in enumerate(tr.states):
@@ -232,10 +269,12 @@ def parse_scenario(proto_or_bytes, source: str = "<scenario>") -> Scenario:
       arr["heading"][a, t], arr["vx"][a, t], arr["vy"][a, t] = s.heading, s.velocity_x, s.velocity_y
       arr["length"][a, t], arr["width"][a, t], arr["height"][a, t] = s.length, s.width, s.height
       valid[a, t] = s.valid
-  if not 0 <= sc.current_time_index < T:
-    raise ScenarioError(f"{where}: field current_time_index={sc.current_time_index} outside [0, {T})")
-  if not 0 <= sc.sdc_track_index < A:
-    raise ScenarioError(f"{where}: field sdc_track_index={sc.sdc_track_index} outside [0, {A})")
+  return arr, valid
+
+
+def _track_roles(sc, where: str) -> dict:
+  """The per-track `Tracks` fields other than states: type, id and the role bits ([A] each)."""
+  A = len(sc.tracks)
   otype = np.asarray([tr.object_type for tr in sc.tracks], np.int32)
   oid = np.asarray([tr.id for tr in sc.tracks], np.int64)
   if len(np.unique(oid)) != A:
@@ -250,72 +289,69 @@ def parse_scenario(proto_or_bytes, source: str = "<scenario>") -> Scenario:
       raise ScenarioError(f"{where}: field tracks_to_predict.track_index={r.track_index} outside [0, {A})")
     ttp[r.track_index] = True
     diff[r.track_index] = r.difficulty
-  tracks = Tracks(**arr, valid=valid, object_type=otype, object_id=oid, is_sdc=is_sdc,
-                  is_object_of_interest=ooi, is_track_to_predict=ttp, predict_difficulty=diff)
+  return dict(object_type=otype, object_id=oid, is_sdc=is_sdc, is_object_of_interest=ooi, is_track_to_predict=ttp,
+              predict_difficulty=diff)
 
-  acc = {k: _empty_polylines() for k in ("lane", "road_line", "road_edge", "crosswalk", "speed_bump", "driveway")}
-  entry, exit_, left, right = [], [], [], []
-  ss_ids, ss_pos, ss_lanes = [], [], []
-  for mf in sc.map_features:
+
+def _features_by_kind(map_features) -> dict[str, list]:
+  """MapFeatures grouped by kind (MAP_KINDS), in proto order; unknown / unset kinds are dropped, as the
+  official code does."""
+  out = {k: [] for k in MAP_KINDS}
+  for mf in map_features:
     kind = mf.WhichOneof("feature_data")
-    if kind == "lane":
-      lane = mf.lane
-      a = acc["lane"]
-      a["ids"].append(mf.id); a["types"].append(lane.type); a["speed"].append(lane.speed_limit_mph)
-      a["pts"].append(_poly_xyz(lane.polyline))
-      entry += [(mf.id, o) for o in lane.entry_lanes]
-      exit_ += [(mf.id, o) for o in lane.exit_lanes]
-      left += [(mf.id, n.feature_id) for n in lane.left_neighbors]
-      right += [(mf.id, n.feature_id) for n in lane.right_neighbors]
-    elif kind in ("road_line", "road_edge"):
-      feat = getattr(mf, kind)
-      a = acc[kind]
-      a["ids"].append(mf.id); a["types"].append(feat.type); a["speed"].append(0.0)
-      a["pts"].append(_poly_xyz(feat.polyline))
-    elif kind in ("crosswalk", "speed_bump", "driveway"):
-      a = acc[kind]
-      a["ids"].append(mf.id); a["types"].append(0); a["speed"].append(0.0)
-      a["pts"].append(_poly_xyz(getattr(mf, kind).polygon))
-    elif kind == "stop_sign":
-      s = mf.stop_sign
-      ss_lanes += [(len(ss_ids), l) for l in s.lane]
-      ss_ids.append(mf.id)
-      ss_pos.append((s.position.x, s.position.y, s.position.z))
-    # Unknown / unset kinds are ignored, as the official code does.
+    if kind in out:
+      out[kind].append(mf)
+  return out
 
-  lane_ids = sorted({ls.lane for dms in sc.dynamic_map_states for ls in dms.lane_states})
+
+def _parse_lanes(feats) -> tuple[Polylines, LaneGraph]:
+  """Lane centres and their connectivity (entry / exit lanes, left / right neighbours)."""
+  entry, exit_, left, right = [], [], [], []
+  for mf in feats:
+    lane = mf.lane
+    entry += [(mf.id, o) for o in lane.entry_lanes]
+    exit_ += [(mf.id, o) for o in lane.exit_lanes]
+    left += [(mf.id, n.feature_id) for n in lane.left_neighbors]
+    right += [(mf.id, n.feature_id) for n in lane.right_neighbors]
+  lanes = _finish_polylines([mf.id for mf in feats], [mf.lane.type for mf in feats],
+                            [mf.lane.speed_limit_mph for mf in feats], [_poly_xyz(mf.lane.polyline) for mf in feats])
+  graph = LaneGraph(entry=_pairs(entry), exit=_pairs(exit_), left_neighbor=_pairs(left), right_neighbor=_pairs(right))
+  return lanes, graph
+
+
+def _parse_polylines(feats, kind: str) -> Polylines:
+  """Road lines / edges (typed polylines) or crosswalks, speed bumps, driveways (untyped polygons)."""
+  if kind in ("road_line", "road_edge"):
+    types = [getattr(mf, kind).type for mf in feats]
+    pts = [_poly_xyz(getattr(mf, kind).polyline) for mf in feats]
+  else:
+    types = [0] * len(feats)
+    pts = [_poly_xyz(getattr(mf, kind).polygon) for mf in feats]
+  return _finish_polylines([mf.id for mf in feats], types, [0.0] * len(feats), pts)
+
+
+def _parse_stop_signs(feats) -> StopSigns:
+  lanes = [(i, l) for i, mf in enumerate(feats) for l in mf.stop_sign.lane]
+  pos = [(mf.stop_sign.position.x, mf.stop_sign.position.y, mf.stop_sign.position.z) for mf in feats]
+  return StopSigns(feature_id=np.asarray([mf.id for mf in feats], np.int64),
+                   position=np.asarray(pos, np.float64).reshape(-1, 3), lanes=_pairs(lanes))
+
+
+def _parse_dynamic_map_states(dynamic_map_states) -> DynamicMapStates:
+  """Signal states per step over the sorted union of the lanes that appear at any step."""
+  lane_ids = sorted({ls.lane for dms in dynamic_map_states for ls in dms.lane_states})
   col = {lid: k for k, lid in enumerate(lane_ids)}
-  Td, L = len(sc.dynamic_map_states), len(lane_ids)
+  Td, L = len(dynamic_map_states), len(lane_ids)
   state = np.zeros((Td, L), np.int32)
   present = np.zeros((Td, L), bool)
   stop = np.zeros((Td, L, 3), np.float64)
-  for t, dms in enumerate(sc.dynamic_map_states):
+  for t, dms in enumerate(dynamic_map_states):
     for ls in dms.lane_states:
       k = col[ls.lane]
       state[t, k] = ls.state
       present[t, k] = True
       stop[t, k] = (ls.stop_point.x, ls.stop_point.y, ls.stop_point.z)
-
-  out = Scenario(
-      scenario_id=sc.scenario_id,
-      timestamps_seconds=np.asarray(sc.timestamps_seconds, np.float64),
-      current_time_index=int(sc.current_time_index),
-      sdc_track_index=int(sc.sdc_track_index),
-      tracks=tracks,
-      lanes=_finish_polylines(acc["lane"]),
-      lane_graph=LaneGraph(entry=_pairs(entry), exit=_pairs(exit_), left_neighbor=_pairs(left), right_neighbor=_pairs(right)),
-      road_lines=_finish_polylines(acc["road_line"]),
-      road_edges=_finish_polylines(acc["road_edge"]),
-      crosswalks=_finish_polylines(acc["crosswalk"]),
-      speed_bumps=_finish_polylines(acc["speed_bump"]),
-      driveways=_finish_polylines(acc["driveway"]),
-      stop_signs=StopSigns(feature_id=np.asarray(ss_ids, np.int64), position=np.asarray(ss_pos, np.float64).reshape(-1, 3),
-                           lanes=_pairs(ss_lanes)),
-      dynamic_map_states=DynamicMapStates(lane_id=np.asarray(lane_ids, np.int64), state=state, present=present,
-                                          stop_point=stop),
-  )
-  check_finite(out, where)
-  return out
+  return DynamicMapStates(lane_id=np.asarray(lane_ids, np.int64), state=state, present=present, stop_point=stop)
 
 
 _STATE_FIELDS = {"x": "center_x", "y": "center_y", "z": "center_z", "heading": "heading", "vx": "velocity_x",

@@ -316,7 +316,6 @@ def simulate(net: roads.Network, plan: sig.SignalPlan | None, rng: np.random.Gen
 
   `trace`, when given, receives per-step driver internals (lane, s, d, psi, v, gap_l, gap_o) for debugging.
   """
-  L = net.lanes
   T_sim = warmup + num_steps
   times = (np.arange(T_sim) - warmup) * DT
   if plan is not None and len(net.controlled):
@@ -324,8 +323,28 @@ def simulate(net: roads.Network, plan: sig.SignalPlan | None, rng: np.random.Gen
   else:
     sig_states = np.zeros((T_sim, 1), np.int32)
   walk = sig.walk_allowed(plan, net.crosswalk_group, times) if len(net.crosswalks) else np.zeros((T_sim, 0), bool)
+  pop = _populate(net, rng)
+  rec, rec_valid = _run_blocks(net, pop.D, pop.P, sig_states, walk, pop.rate, rng, T_sim, warmup, trace)
+  rec = {k: a[warmup:] for k, a in rec.items()}
+  rec_valid = rec_valid[warmup:]
+  return _assemble(pop, rec, rec_valid, num_steps, rng, trace)
 
-  # Populations (the budget keeps every scene within WOMD's 128 tracks).
+
+@dataclasses.dataclass(frozen=True)
+class _Population:
+  """The agents of a scene before its first step: drivers D (with the entry pool), pedestrians P, parked
+  vehicles parked f64 [K, 3] and static objects statics f64 [Q, 3] (x, y, heading), and the entry rate
+  (entries per source per MOBIL period)."""
+  D: _Drivers
+  P: _Peds
+  parked: np.ndarray
+  statics: np.ndarray
+  rate: float
+
+
+def _populate(net: roads.Network, rng) -> _Population:
+  """Populations (the budget keeps every scene within WOMD's 128 tracks), with overlapping spawns dropped."""
+  L = net.lanes
   density = rng.choice(3, p=[0.3, 0.45, 0.25])
   mean_gap = [rng.uniform(35, 70), rng.uniform(14, 35), rng.uniform(5, 14)][density]
   parked = net.parking[:max(0, min(len(net.parking), int(rng.integers(8, 40))))]
@@ -342,17 +361,25 @@ def simulate(net: roads.Network, plan: sig.SignalPlan | None, rng: np.random.Gen
   lane0, s0, typ0 = _spawn_drivers(net, rng, mean_gap, min(budget, 90))
   D = _Drivers(L, rng, lane0, s0, typ0, n_pool)
   P = _Peds(net, rng, min(n_walk, 30), min(n_stand, 30 - min(n_walk, 30)), max(0, n_ped - n_walk - n_stand))
-  N = D.N
   rate = (rng.uniform(0.05, 0.35) * (3 - density) / 2 + 0.05) * MOBIL_EVERY / 10  # entries per source per second
   _update_pose(D, L)
   _drop_spawn_overlaps(D, len(lane0))
-
-  rec = {k: np.zeros((T_sim, N + P.P)) for k in ("x", "y", "h", "v")}
-  rec_valid = np.zeros((T_sim, N + P.P), bool)
   if P.P:
     P.heading = np.where(P.v_des > 0, P.h, P.stand_h)
     P.blocked = np.zeros(P.P, bool)
-  # Blocks of DECIDE_EVERY steps: decisions start a block, MOBIL / entries end every other one.
+  return _Population(D=D, P=P, parked=parked, statics=statics, rate=rate)
+
+
+def _run_blocks(net: roads.Network, D: _Drivers, P: _Peds, sig_states, walk, rate: float, rng, T_sim: int,
+                warmup: int, trace: dict | None):
+  """All T_sim steps of drivers and pedestrians: ({x, y, h, v}: f64 [T_sim, N + P], valid: bool [T_sim, N + P]).
+
+  Blocks of DECIDE_EVERY steps: decisions start a block, MOBIL / entries end every other one.
+  """
+  L = net.lanes
+  N = D.N
+  rec = {k: np.zeros((T_sim, N + P.P)) for k in ("x", "y", "h", "v")}
+  rec_valid = np.zeros((T_sim, N + P.P), bool)
   for t0, t1 in _blocks(T_sim):
     K = t1 - t0
     decide = t0 % DECIDE_EVERY == 0
@@ -371,15 +398,24 @@ def simulate(net: roads.Network, plan: sig.SignalPlan | None, rng: np.random.Gen
     rec["x"][t0:t1, :N], rec["y"][t0:t1, :N], rec["h"][t0:t1, :N] = blk.x, blk.y, blk.h
     rec["v"][t0:t1, :N], rec_valid[t0:t1, :N] = blk.v, blk.act
     if trace is not None:
-      for r in range(max(t0, warmup) - t0, K):
-        for name in ("s", "d", "psi", "v", "lane"):
-          trace.setdefault(name, []).append(getattr(blk, name)[r])
-        for name in ("gap_l", "gap_o"):
-          trace.setdefault(name, []).append(getattr(D, name).copy())
-  rec = {k: a[warmup:] for k, a in rec.items()}
-  rec_valid = rec_valid[warmup:]
-  # Assemble: drivers, pedestrians, parked vehicles, static objects.
-  K, Q = len(parked), len(statics)
+      _trace_block(trace, D, blk, max(t0, warmup) - t0, K)
+  return rec, rec_valid
+
+
+def _trace_block(trace: dict, D: _Drivers, blk: _Block, r0: int, K: int) -> None:
+  """Appends the driver internals of block rows r0..K-1 (the recorded steps) to `trace`."""
+  for r in range(r0, K):
+    for name in ("s", "d", "psi", "v", "lane"):
+      trace.setdefault(name, []).append(getattr(blk, name)[r])
+    for name in ("gap_l", "gap_o"):
+      trace.setdefault(name, []).append(getattr(D, name).copy())
+
+
+def _assemble(pop: _Population, rec: dict, rec_valid, num_steps: int, rng, trace: dict | None) -> Trajectories:
+  """Assemble: drivers, pedestrians, parked vehicles, static objects; overlapping tracks end; invalid steps zeroed."""
+  D, P = pop.D, pop.P
+  N = D.N
+  K, Q = len(pop.parked), len(pop.statics)
   pL, pW, pH = _vehicle_dims(rng, K)
   pL = np.minimum(pL, 5.6)
   pW = np.minimum(pW, 2.1)
@@ -390,7 +426,7 @@ def simulate(net: roads.Network, plan: sig.SignalPlan | None, rng: np.random.Gen
   valid = np.zeros((A, num_steps), bool)
   n1 = N + P.P
   x[:n1], y[:n1], hd[:n1], valid[:n1] = rec["x"].T, rec["y"].T, rec["h"].T, rec_valid.T
-  stat = np.concatenate([parked, statics]) if K + Q else np.zeros((0, 3))
+  stat = np.concatenate([pop.parked, pop.statics]) if K + Q else np.zeros((0, 3))
   x[n1:] = stat[:, 0:1]
   y[n1:] = stat[:, 1:2]
   hd[n1:] = stat[:, 2:3]
@@ -508,14 +544,60 @@ def _update_pose(D: _Drivers, L: roads.LaneTable):
 
 
 def _perceive(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds):
-  """Decision inputs at 5 Hz: leader gap and speed, the nearest stop obstacle, the desired speed."""
+  """Decision inputs at 5 Hz: leader gap and speed, the nearest stop obstacle, the desired speed.
+
+  Sets D.gap_l, D.v_l, D.lead_id, D.gap_o, D.v0e ([N]) and D._sorted, and steps the junction state
+  (stop-sign counts and releases, the amber decision).
+  """
+  lane = np.maximum(D.route[:, 0], 0)
+  half = D.length / 2
+  gap_l, v_l, lead_id, D._sorted = _route_leaders(D, L, lane, half)
+  c, Dj = _next_junction(D, L)
+  cc = np.maximum(c, 0)
+  # A new junction ahead starts its stop-sign wait afresh.
+  newc = c != D.c_prev
+  D.released &= ~newc
+  D.stop_cnt[newc] = 0
+  D.c_prev = c.copy()
+  v0 = _desired_speed(D)
+
+  # --- Stop lines: signals (with the amber dilemma) and stop signs.
+  gline = Dj - half - 1.0
+  before = gline > -0.6
+  sg = _signal_ahead(D, L, c, cc, Dj, gline, before, st_row)
+  D.amber_go, D.amber_dec = sg.amber_go, sg.amber
+  stop_ctrl, D.stop_cnt, rel = _stop_sign_ahead(D, L, c, cc, gline, before)
+  D.released |= rel
+  D.commit_t = np.where(rel, float(t), D.commit_t)
+  # The command is held for a decision period: aim short by the distance covered in half of it.
+  gap_o = np.where(sg.stop | stop_ctrl, np.maximum(gline - D.v * (0.5 * DECIDE_EVERY * DT), 0.0) + D.s0, _INF)
+
+  # --- Junction conflicts, the probe inside junctions, pedestrians: each can only shorten gap_o.
+  committed = np.where(sg.has_sig, (sg.st == sig.GO) | (sg.st == sig.ARROW_GO) | (sg.amber & sg.amber_go) | ~before,
+                       np.where(L.stop_ctrl[cc], D.released | ~before, True)) & (c >= 0)
+  jc = _junction_conflicts(D, L, c, Dj, half, committed)
+  gap_o[jc.near] = np.minimum(gap_o[jc.near], jc.gap_yield)
+  jn, gap_probe = _junction_probe(D, c, Dj, half)
+  gap_o[jn] = np.minimum(gap_o[jn], gap_probe)
+  use_div = jc.gap_div < gap_l
+  gap_l = np.where(use_div, jc.gap_div, gap_l)
+  v_l = np.where(use_div, jc.v_div, v_l)
+  lead_id = np.where(use_div, jc.id_div, lead_id)
+  cl, gap_ped = _pedestrians_ahead(D, L, P, half)
+  gap_o[cl] = np.minimum(gap_o[cl], gap_ped)
+
+  D.gap_l, D.v_l, D.lead_id, D.gap_o, D.v0e = gap_l, v_l, lead_id, gap_o, v0
+
+
+def _route_leaders(D: _Drivers, L: roads.LaneTable, lane, half):
+  """(gap_l, v_l, lead_id) [N] of the leader on each route (_INF / 0 / -1 for none) and the sorted
+  entries (lane, s, id) that `_enter` reuses.
+
+  Entries are sorted by (lane, s); lane-changers also occupy their old lane (at the same fraction).
+  """
   N = D.N
   act = D.active
-  lane = np.maximum(D.route[:, 0], 0)
   s, v = D.s, D.v
-  half = D.length / 2
-
-  # --- Leaders on the route: entries sorted by (lane, s); lane-changers also occupy their old lane.
   ids = np.nonzero(act)[0]
   gid = np.nonzero(act & D.chg)[0]
   ent_id = np.concatenate([ids, gid])
@@ -555,135 +637,180 @@ def _perceive(D: _Drivers, L: roads.LaneTable, st_row, t: int, P: _Peds):
     gap_l[ids] = np.where(ok, gap_l[ids] - half[ids] - half[lead], _INF)
     v_l[ids] = np.where(ok, v[lead], 0.0)
     lead_id[ids] = np.where(ok, lead, -1)
-  D._sorted = (sl, ss, sid)
+  return gap_l, v_l, lead_id, (sl, ss, sid)
 
-  # --- Next junction lane and the distance to its start.
+
+def _next_junction(D: _Drivers, L: roads.LaneTable):
+  """(c, Dj) [N]: the next junction lane on each active route within 160 m (-1 none), and the route
+  distance from the driver to its start."""
+  N = D.N
   rj = L.junction[np.maximum(D.route, 0)] & (D.route >= 0)
   kj = np.argmax(rj, 1)
   c = np.where(rj.any(1), D.route[np.arange(N), kj], -1)
-  Dj = D.cum[np.arange(N), kj] - s
-  c = np.where((Dj < 160.0) & act, c, -1)
-  cc = np.maximum(c, 0)
-  newc = c != D.c_prev
-  D.released &= ~newc
-  D.stop_cnt[newc] = 0
-  D.c_prev = c.copy()
+  Dj = D.cum[np.arange(N), kj] - D.s
+  c = np.where((Dj < 160.0) & D.active, c, -1)
+  return c, Dj
 
-  # --- Desired speed: lane speed limits and anticipated curve caps along the route.
+
+def _desired_speed(D: _Drivers):
+  """v0 [N]: lane speed limits and anticipated curve caps along the route (braking at b to each)."""
   cap = D.cap
-  dist_k = np.maximum(D.cum - s[:, None], 0.0)
+  dist_k = np.maximum(D.cum - D.s[:, None], 0.0)
   dist_k[:, 0] = 0.0
   v0 = np.sqrt(cap ** 2 + 2.0 * D.b[:, None] * dist_k).min(1)
-  v0 = np.minimum(np.maximum(v0, 0.5), 33.0)
+  return np.minimum(np.maximum(v0, 0.5), 33.0)
 
-  # --- Stop lines: signals (with the amber dilemma) and stop signs.
-  gline = Dj - half - 1.0
+
+@dataclasses.dataclass(frozen=True)
+class _SignalAhead:
+  """The signal at each driver's next junction lane (arrays [N]).
+
+  Attributes:
+    has_sig: the lane is signalised; st: its state (sig.*, 0 without a signal); amber: it shows amber;
+    amber_go: the driver decided to run this amber; stop: the driver must stop for the signal.
+  """
+  has_sig: np.ndarray
+  st: np.ndarray
+  amber: np.ndarray
+  amber_go: np.ndarray
+  stop: np.ndarray
+
+
+def _signal_ahead(D: _Drivers, L: roads.LaneTable, c, cc, Dj, gline, before, st_row) -> _SignalAhead:
+  """Signal states ahead and the amber dilemma: a new amber is run when stopping would need more than bdil."""
+  v = D.v
   col = L.signal_col[cc]
   has_sig = (c >= 0) & (col >= 0)
   st = np.where(has_sig, st_row[np.maximum(col, 0)], 0)
   red = (st == sig.STOP) | (st == sig.ARROW_STOP)
   amber = (st == sig.CAUTION) | (st == sig.ARROW_CAUTION)
   new_amber = amber & ~D.amber_dec
-  D.amber_go = np.where(new_amber, v * v / (2.0 * np.maximum(gline, 0.1)) > D.bdil, D.amber_go & amber)
-  D.amber_dec = amber
-  before = gline > -0.6
+  amber_go = np.where(new_amber, v * v / (2.0 * np.maximum(gline, 0.1)) > D.bdil, D.amber_go & amber)
   # A slow vehicle whose bumper overshot the line but whose centre has not reached the stop point waits
   # (on red, and on an amber it did not decide to run).
-  creep = (red | (amber & ~D.amber_go)) & (Dj > 0.0) & (v < 3.0)
-  stop_sig = has_sig & ((before & (red | (amber & ~D.amber_go))) | creep)
-  stop_ctrl = (c >= 0) & L.stop_ctrl[cc] & before & ~D.released
-  at_line = stop_ctrl & (gline < 3.0) & (v < 0.3)
-  D.stop_cnt = np.where(at_line, D.stop_cnt + 1, D.stop_cnt)
-  rel = stop_ctrl & (D.stop_cnt >= D.stop_need)
-  D.released |= rel
-  D.commit_t = np.where(rel, float(t), D.commit_t)
-  stop_ctrl &= ~rel
-  # The command is held for a decision period: aim short by the distance covered in half of it.
-  gap_o = np.where(stop_sig | stop_ctrl, np.maximum(gline - v * (0.5 * DECIDE_EVERY * DT), 0.0) + D.s0, _INF)
+  creep = (red | (amber & ~amber_go)) & (Dj > 0.0) & (v < 3.0)
+  stop = has_sig & ((before & (red | (amber & ~amber_go))) | creep)
+  return _SignalAhead(has_sig=has_sig, st=st, amber=amber, amber_go=amber_go, stop=stop)
 
-  # --- Junction conflicts among drivers near a junction.
-  committed = np.where(has_sig, (st == sig.GO) | (st == sig.ARROW_GO) | (amber & D.amber_go) | ~before,
-                       np.where(L.stop_ctrl[cc], D.released | ~before, True)) & (c >= 0)
+
+def _stop_sign_ahead(D: _Drivers, L: roads.LaneTable, c, cc, gline, before):
+  """(stop, stop_cnt, released) [N]: who must stop at a stop sign, the updated counts of decisions spent
+  stopped at the line, and who is released now (the count reached the driver's stop_need)."""
+  stop_ctrl = (c >= 0) & L.stop_ctrl[cc] & before & ~D.released
+  at_line = stop_ctrl & (gline < 3.0) & (D.v < 0.3)
+  stop_cnt = np.where(at_line, D.stop_cnt + 1, D.stop_cnt)
+  rel = stop_ctrl & (stop_cnt >= D.stop_need)
+  return stop_ctrl & ~rel, stop_cnt, rel
+
+
+@dataclasses.dataclass(frozen=True)
+class _Conflicts:
+  """Junction conflicts among drivers near a junction.
+
+  Attributes:
+    near: i64 [n] drivers that were checked (empty when fewer than two); gap_yield: f64 [n] their stop
+      gap for yielding to crossing traffic (_INF + s0 when none).
+    gap_div, v_div, id_div: [N] gap to, speed and index of the vehicle ahead on a diverging lane
+      (_INF / 0 / -1 for none).
+  """
+  near: np.ndarray
+  gap_yield: np.ndarray
+  gap_div: np.ndarray
+  v_div: np.ndarray
+  id_div: np.ndarray
+
+
+def _junction_conflicts(D: _Drivers, L: roads.LaneTable, c, Dj, half, committed) -> _Conflicts:
+  """Crossing conflicts (yield to a vehicle in the zone, or a committed one with priority arriving within
+  tgap) and diverging lanes (follow the vehicle already on the shared start) among drivers near a junction."""
+  N = D.N
+  v = D.v
   near = np.nonzero((c >= 0) & (Dj < 20.0 + 6.0 * v))[0]
   gap_div = np.full(N, _INF)
   v_div = np.zeros(N)
   id_div = -np.ones(N, np.int64)
-  if len(near) > 1:
-    ci, Di, hi, vi = c[near], Dj[near], half[near], v[near]
-    flat = (ci[:, None] * L.num_lanes + ci[None, :]).ravel()
-    shp = (len(ci), len(ci))
-    ct = L.conflict.ravel()[flat].reshape(shp)
-    zi_in = L.zin.ravel()[flat].reshape(shp)
-    zi_out = L.zout.ravel()[flat].reshape(shp)
-    front_i = Di[:, None] + zi_in - hi[:, None]
-    front_j = front_i.T
-    occ_j = (front_j < 0.0) & (Di[None, :] + zi_out.T + hi[None, :] > 0.0)
-    pr = L.prio[ci]
-    ctm = D.commit_t[near]
-    ii = near
-    prio_j = (pr[None, :] > pr[:, None]) | ((pr[None, :] == pr[:, None]) & (
-        (ctm[None, :] < ctm[:, None]) | ((ctm[None, :] == ctm[:, None]) & (ii[None, :] < ii[:, None]))))
-    tj = np.maximum(front_j, 0.0) / np.maximum(vi[None, :], 1.0)
-    yld = (ct == roads.CONFLICT_CROSS) & (front_i >= 0.0) & (
-        occ_j | (committed[near][None, :] & prio_j & (tj < D.tgap[near][:, None])))
-    gy = np.where(yld, front_i - 0.5, _INF).min(1)
-    gap_o[near] = np.minimum(gap_o[near], np.maximum(gy, 0.0) + D.s0[near])
-    dd = Di[:, None] - Di[None, :]
-    div = (ct == roads.CONFLICT_DIVERGE) & (Di[None, :] <= 0.0) & (-Di[None, :] - hi[None, :] < zi_out.T) & (dd > 0)
-    gd = np.where(div, dd - hi[:, None] - hi[None, :], _INF)
-    jd = np.argmin(gd, 1)
-    gap_div[near] = gd[np.arange(len(near)), jd]
-    v_div[near] = vi[jd]
-    id_div[near] = near[jd]
-  # Safety net inside junctions: a probe ahead of the bumper that would enter another vehicle's box.
-  jn = np.nonzero((c >= 0) & (Dj < 15.0))[0]
-  if len(jn) > 1:
-    reach = 1.5 + 1.0 * v[jn]
-    xj, yj = D.x[jn], D.y[jn]
-    ch, sh = np.cos(D.h[jn]), np.sin(D.h[jn])
-    hj, wj = half[jn], D.width[jn] / 2
-    # Probes at the bumper and 0.5 / 1.0 reach ahead of it, all at once: [3 probes, n probing, n others].
-    fr = np.array([0.0, 0.5, 1.0])[:, None]
-    dist = hj[None, :] + fr * reach[None, :]
-    rx = (xj + ch * dist)[:, :, None] - xj[None, None, :]
-    ry = (yj + sh * dist)[:, :, None] - yj[None, None, :]
-    lon = rx * ch + ry * sh
-    lat = ry * ch - rx * sh
-    inside = (np.abs(lon) < hj + 0.3) & (np.abs(lat) < (wj[None, :] + wj[:, None] + 0.3))
-    inside[:, np.arange(len(jn)), np.arange(len(jn))] = False
-    any_in = inside.any(2)  # [3, n]
-    hit_d = np.where(any_in[0], 0.0, np.where(any_in[1], 0.5 * reach, np.where(any_in[2], reach, _INF)))
-    gap_o[jn] = np.minimum(gap_o[jn], np.where(hit_d < _INF, np.maximum(hit_d - 0.3, 0.0) + D.s0[jn], _INF))
-  use_div = gap_div < gap_l
-  gap_l = np.where(use_div, gap_div, gap_l)
-  v_l = np.where(use_div, v_div, v_l)
-  lead_id = np.where(use_div, id_div, lead_id)
+  if len(near) <= 1:
+    return _Conflicts(near=near[:0], gap_yield=np.zeros(0), gap_div=gap_div, v_div=v_div, id_div=id_div)
+  ci, Di, hi, vi = c[near], Dj[near], half[near], v[near]
+  flat = (ci[:, None] * L.num_lanes + ci[None, :]).ravel()
+  shp = (len(ci), len(ci))
+  ct = L.conflict.ravel()[flat].reshape(shp)
+  zi_in = L.zin.ravel()[flat].reshape(shp)
+  zi_out = L.zout.ravel()[flat].reshape(shp)
+  front_i = Di[:, None] + zi_in - hi[:, None]
+  front_j = front_i.T
+  occ_j = (front_j < 0.0) & (Di[None, :] + zi_out.T + hi[None, :] > 0.0)
+  pr = L.prio[ci]
+  ctm = D.commit_t[near]
+  ii = near
+  prio_j = (pr[None, :] > pr[:, None]) | ((pr[None, :] == pr[:, None]) & (
+      (ctm[None, :] < ctm[:, None]) | ((ctm[None, :] == ctm[:, None]) & (ii[None, :] < ii[:, None]))))
+  tj = np.maximum(front_j, 0.0) / np.maximum(vi[None, :], 1.0)
+  yld = (ct == roads.CONFLICT_CROSS) & (front_i >= 0.0) & (
+      occ_j | (committed[near][None, :] & prio_j & (tj < D.tgap[near][:, None])))
+  gy = np.where(yld, front_i - 0.5, _INF).min(1)
+  gap_yield = np.maximum(gy, 0.0) + D.s0[near]
+  dd = Di[:, None] - Di[None, :]
+  div = (ct == roads.CONFLICT_DIVERGE) & (Di[None, :] <= 0.0) & (-Di[None, :] - hi[None, :] < zi_out.T) & (dd > 0)
+  gd = np.where(div, dd - hi[:, None] - hi[None, :], _INF)
+  jd = np.argmin(gd, 1)
+  gap_div[near] = gd[np.arange(len(near)), jd]
+  v_div[near] = vi[jd]
+  id_div[near] = near[jd]
+  return _Conflicts(near=near, gap_yield=gap_yield, gap_div=gap_div, v_div=v_div, id_div=id_div)
 
-  # --- Pedestrians in the path ahead (two route segments).
+
+def _junction_probe(D: _Drivers, c, Dj, half):
+  """(jn, gap) [n]: the safety net inside junctions. Drivers within 15 m of one probe ahead of their bumper;
+  a probe that would enter another vehicle's box gives a stop gap (_INF when clear; empty for fewer than two)."""
+  jn = np.nonzero((c >= 0) & (Dj < 15.0))[0]
+  if len(jn) <= 1:
+    return jn[:0], np.zeros(0)
+  reach = 1.5 + 1.0 * D.v[jn]
+  xj, yj = D.x[jn], D.y[jn]
+  ch, sh = np.cos(D.h[jn]), np.sin(D.h[jn])
+  hj, wj = half[jn], D.width[jn] / 2
+  # Probes at the bumper and 0.5 / 1.0 reach ahead of it, all at once: [3 probes, n probing, n others].
+  fr = np.array([0.0, 0.5, 1.0])[:, None]
+  dist = hj[None, :] + fr * reach[None, :]
+  rx = (xj + ch * dist)[:, :, None] - xj[None, None, :]
+  ry = (yj + sh * dist)[:, :, None] - yj[None, None, :]
+  lon = rx * ch + ry * sh
+  lat = ry * ch - rx * sh
+  inside = (np.abs(lon) < hj + 0.3) & (np.abs(lat) < (wj[None, :] + wj[:, None] + 0.3))
+  inside[:, np.arange(len(jn)), np.arange(len(jn))] = False
+  any_in = inside.any(2)  # [3, n]
+  hit_d = np.where(any_in[0], 0.0, np.where(any_in[1], 0.5 * reach, np.where(any_in[2], reach, _INF)))
+  return jn, np.where(hit_d < _INF, np.maximum(hit_d - 0.3, 0.0) + D.s0[jn], _INF)
+
+
+def _pedestrians_ahead(D: _Drivers, L: roads.LaneTable, P: _Peds, half):
+  """(cl, gap) [n]: active drivers within 20 m of a crossing pedestrian and their stop gap to the first one
+  in the path ahead (two route segments, to 8 m and 22 m; _INF when the path is clear)."""
+  N = D.N
   px, py = P.x, P.y
   pa = P.active & P.crosser & ~P.wait if P.P else P.active
   close = np.zeros(N, bool)
   if P.P and pa.any():
-    close = act & (((D.x[:, None] - px[None, pa]) ** 2 + (D.y[:, None] - py[None, pa]) ** 2).min(1) < 20.0 ** 2)
-  if close.any():
-    cl = np.nonzero(close)[0]
-    nc = len(cl)
-    best = np.full(nc, _INF)
-    xa, ya, base = D.x[cl], D.y[cl], np.zeros(nc)
-    for ahead in (8.0, 22.0):
-      xb, yb = _route_pose(D, L, cl, ahead)
-      sx, sy = xb - xa, yb - ya
-      sl2 = np.maximum(sx * sx + sy * sy, 1e-6)
-      rx, ry = px[None, :] - xa[:, None], py[None, :] - ya[:, None]
-      tt = (rx * sx[:, None] + ry * sy[:, None]) / sl2[:, None]
-      lat = np.abs(rx * sy[:, None] - ry * sx[:, None]) / np.sqrt(sl2)[:, None]
-      hit = pa[None, :] & (tt > 0.0) & (tt <= 1.0) & (lat < D.width[cl, None] / 2 + 1.2)
-      along = base[:, None] + tt * np.sqrt(sl2)[:, None]
-      best = np.minimum(best, np.where(hit, along, _INF).min(1))
-      xa, ya, base = xb, yb, base + np.sqrt(sl2)
-    gap_o[cl] = np.minimum(gap_o[cl], np.where(best < _INF, np.maximum(best - half[cl] - 1.5, 0.0) + D.s0[cl], _INF))
-
-  D.gap_l, D.v_l, D.lead_id, D.gap_o, D.v0e = gap_l, v_l, lead_id, gap_o, v0
+    close = D.active & (((D.x[:, None] - px[None, pa]) ** 2 + (D.y[:, None] - py[None, pa]) ** 2).min(1) < 20.0 ** 2)
+  cl = np.nonzero(close)[0]
+  if len(cl) == 0:
+    return cl, np.zeros(0)
+  nc = len(cl)
+  best = np.full(nc, _INF)
+  xa, ya, base = D.x[cl], D.y[cl], np.zeros(nc)
+  for ahead in (8.0, 22.0):
+    xb, yb = _route_pose(D, L, cl, ahead)
+    sx, sy = xb - xa, yb - ya
+    sl2 = np.maximum(sx * sx + sy * sy, 1e-6)
+    rx, ry = px[None, :] - xa[:, None], py[None, :] - ya[:, None]
+    tt = (rx * sx[:, None] + ry * sy[:, None]) / sl2[:, None]
+    lat = np.abs(rx * sy[:, None] - ry * sx[:, None]) / np.sqrt(sl2)[:, None]
+    hit = pa[None, :] & (tt > 0.0) & (tt <= 1.0) & (lat < D.width[cl, None] / 2 + 1.2)
+    along = base[:, None] + tt * np.sqrt(sl2)[:, None]
+    best = np.minimum(best, np.where(hit, along, _INF).min(1))
+    xa, ya, base = xb, yb, base + np.sqrt(sl2)
+  return cl, np.where(best < _INF, np.maximum(best - half[cl] - 1.5, 0.0) + D.s0[cl], _INF)
 
 
 def _control(D: _Drivers, first: bool, rng):

@@ -325,8 +325,60 @@ def _static_spots(edge: np.ndarray, rng, k: int) -> np.ndarray:
   return np.concatenate([p, rng.uniform(-np.pi, np.pi, (k, 1))], 1)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Arm:
+  """One straight arm of a junction (units: metres, radians, mph).
+
+  Attributes:
+    theta: direction out of the junction; u: f64 [2] its unit vector; n: f64 [2] the left normal of u.
+    r: the road it belongs to (0 or 1; opposite arms share one); n_in, n_out: lanes towards / away from
+    the junction; w: lane width; h: median half-width; park: parking strips; bay: a left-turn bay;
+    R: arm length; wl, wr: width left / right of the reference line; speed: limit (mph).
+  """
+  theta: float
+  u: np.ndarray
+  n: np.ndarray
+  r: int
+  n_in: int
+  n_out: int
+  w: float
+  h: float
+  park: bool
+  bay: bool
+  R: float
+  wl: float
+  wr: float
+  speed: float
+
+
+@dataclasses.dataclass(frozen=True)
+class _ArmRoads:
+  """What building an arm added to the map: lane indices away from (out) and towards (inn) the junction,
+  left to right, and its road edges (f64 [n, 2]; right_edge runs outward, left_edge inward)."""
+  out: list
+  inn: list
+  right_edge: np.ndarray
+  left_edge: np.ndarray
+
+
 def _junction(m: _Map, rng, kind: str) -> None:
   """Signalised 4-way, stop-controlled 4-way or T junction at the origin with straight arms."""
+  arms = _junction_arms(rng, kind)
+  junction = m.new_junction()
+  n_arms = len(arms)
+  gaps = np.diff(np.concatenate([[a.theta for a in arms], [arms[0].theta + 2 * np.pi]]))
+  wmax = max(max(a.wl, a.wr) for a in arms)
+  m_edge = wmax / math.sin(min(float(gaps.min()), math.pi / 2)) + rng.uniform(5.0, 9.0)
+  cw = rng.uniform(3.0, 4.0)
+  ms = m_edge + 0.5 + cw + 1.0  # the stop line: lanes end / start here
+  stop_arms = set(range(n_arms)) if kind == "stop4" else ({1} if kind == "stopT" else set())
+  built = [_junction_arm(m, rng, a, kind, m_edge, cw, ms, k in stop_arms) for k, a in enumerate(arms)]
+  _junction_corners(m, rng, arms, built)
+  _junction_connectors(m, kind, arms, built, stop_arms, m_edge, ms, junction)
+
+
+def _junction_arms(rng, kind: str) -> list[_Arm]:
+  """The arms' directions (jittered by up to 8 degrees) and cross-sections, drawn per road."""
   n_arms = 3 if kind == "stopT" else 4
   ang = np.radians(np.array([0.0, 90.0, 180.0, 270.0])[:n_arms] + rng.uniform(-8, 8, n_arms))
   signal = kind == "signal4"
@@ -339,102 +391,124 @@ def _junction(m: _Map, rng, kind: str) -> None:
   widths = rng.uniform(3.2, 3.8, 2)
   bays = [signal and rng.random() < 0.6, signal and rng.random() < 0.4]
   medians = [rng.uniform(0.3, 1.0) if (signal and rng.random() < 0.3) else 0.0 for _ in range(2)]
-  junction = m.new_junction()
   arms = []
   for k in range(n_arms):
     r = k % 2
     park = roads[r] <= 2 and rng.random() < 0.3
     n_out, n_in = roads[r], roads[r] + int(bays[r])
     h, w = medians[r], widths[r]
-    arms.append(dict(theta=ang[k], u=geo.dir_of(ang[k]), n=geo.rot90(geo.dir_of(ang[k])), r=r, n_in=n_in,
+    arms.append(_Arm(theta=ang[k], u=geo.dir_of(ang[k]), n=geo.rot90(geo.dir_of(ang[k])), r=r, n_in=n_in,
                      n_out=n_out, w=w, h=h, park=park, bay=bays[r], R=rng.uniform(75, 140),
                      wl=h + n_in * w + (PARK_WIDTH if park else 0.0),
                      wr=h + n_out * w + (PARK_WIDTH if park else 0.0), speed=speeds[r]))
-  gaps = np.diff(np.concatenate([ang, [ang[0] + 2 * np.pi]]))
-  wmax = max(max(a["wl"], a["wr"]) for a in arms)
-  m_edge = wmax / math.sin(min(float(gaps.min()), math.pi / 2)) + rng.uniform(5.0, 9.0)
-  cw = rng.uniform(3.0, 4.0)
-  ms = m_edge + 0.5 + cw + 1.0  # the stop line: lanes end / start here
-  stop_arms = set(range(n_arms)) if kind == "stop4" else ({1} if kind == "stopT" else set())
-  for k, a in enumerate(arms):
-    u, n, w, h = a["u"], a["n"], a["w"], a["h"]
-    p0, p1 = u * ms, u * a["R"]
-    a["out"] = [m.lane(geo.straight(p0 - n * (h + w * (j + 0.5)), p1 - n * (h + w * (j + 0.5))), LANE_SURFACE,
-                       a["speed"], uniform=True) for j in range(a["n_out"])]
-    a["in"] = [m.lane(geo.straight(p1 + n * (h + w * (j + 0.5)), p0 + n * (h + w * (j + 0.5))), LANE_SURFACE,
-                      a["speed"], no_change=(a["bay"] and j == 0), uniform=True) for j in range(a["n_in"])]
-    m.neighbours(a["out"])
-    m.neighbours(a["in"])
-    ref = geo.straight(p0, p1)
-    center = LINE_BROKEN_YELLOW if (kind != "signal4" and rng.random() < 0.3) else LINE_SOLID_DOUBLE_YELLOW
-    _cross_section_lines(m, ref, h, a["n_out"], a["n_in"], w, bay_b=a["bay"], center_kind=center,
-                         outer_f=a["park"], outer_b=a["park"])
-    a["right_edge"] = geo.straight(u * m_edge - n * a["wr"], p1 - n * a["wr"])
-    a["left_edge"] = geo.straight(p1 + n * a["wl"], u * m_edge + n * a["wl"])
-    if a["park"]:
-      m.parking += _slots(geo.straight(u * (ms + 6) - n * (a["wr"] - 1.2), p1 - n * (a["wr"] - 1.2)), rng, 0, 1e9,
-                          False)
-      m.parking += _slots(geo.straight(p1 + n * (a["wl"] - 1.2), u * (ms + 6) + n * (a["wl"] - 1.2)), rng, 0, 1e9,
-                          False)
-    # Crosswalk across the arm, between the corner and the stop line.
-    dc = m_edge + 0.5 + cw / 2
-    m.crosswalks.append(geo.rect(u * dc + n * (a["wl"] - a["wr"]) / 2, n, a["wl"] + a["wr"] + 1.0, cw))
-    m.cw_group.append((1 - a["r"]) if signal else -1)
-    ci = len(m.crosswalks) - 1
-    pa, pb = u * dc - n * (a["wr"] + SIDEWALK_OFFSET), u * dc + n * (a["wl"] + SIDEWALK_OFFSET)
-    m.crossings.append((_crossing_path(pa, pb, u), ci))
-    m.crossings.append((_crossing_path(pb, pa, u), ci))
-    if k in stop_arms:
-      m.stop_signs.append((u * (ms + 0.5) + n * (a["wl"] + 1.0), list(a["in"])))
-  # Corners: arm k's left edge inward, a fillet, arm k+1's right edge outward (road on the left).
+  return arms
+
+
+def _junction_arm(m: _Map, rng, a: _Arm, kind: str, m_edge: float, cw: float, ms: float, stop: bool) -> _ArmRoads:
+  """An arm's lanes (from the stop line out), markings, parking, crosswalk and stop sign."""
+  u, n, w, h = a.u, a.n, a.w, a.h
+  p0, p1 = u * ms, u * a.R
+  out = [m.lane(geo.straight(p0 - n * (h + w * (j + 0.5)), p1 - n * (h + w * (j + 0.5))), LANE_SURFACE,
+                a.speed, uniform=True) for j in range(a.n_out)]
+  inn = [m.lane(geo.straight(p1 + n * (h + w * (j + 0.5)), p0 + n * (h + w * (j + 0.5))), LANE_SURFACE,
+                a.speed, no_change=(a.bay and j == 0), uniform=True) for j in range(a.n_in)]
+  m.neighbours(out)
+  m.neighbours(inn)
+  ref = geo.straight(p0, p1)
+  center = LINE_BROKEN_YELLOW if (kind != "signal4" and rng.random() < 0.3) else LINE_SOLID_DOUBLE_YELLOW
+  _cross_section_lines(m, ref, h, a.n_out, a.n_in, w, bay_b=a.bay, center_kind=center,
+                       outer_f=a.park, outer_b=a.park)
+  right_edge = geo.straight(u * m_edge - n * a.wr, p1 - n * a.wr)
+  left_edge = geo.straight(p1 + n * a.wl, u * m_edge + n * a.wl)
+  if a.park:
+    m.parking += _slots(geo.straight(u * (ms + 6) - n * (a.wr - 1.2), p1 - n * (a.wr - 1.2)), rng, 0, 1e9,
+                        False)
+    m.parking += _slots(geo.straight(p1 + n * (a.wl - 1.2), u * (ms + 6) + n * (a.wl - 1.2)), rng, 0, 1e9,
+                        False)
+  # Crosswalk across the arm, between the corner and the stop line.
+  dc = m_edge + 0.5 + cw / 2
+  m.crosswalks.append(geo.rect(u * dc + n * (a.wl - a.wr) / 2, n, a.wl + a.wr + 1.0, cw))
+  m.cw_group.append((1 - a.r) if kind == "signal4" else -1)
+  ci = len(m.crosswalks) - 1
+  pa, pb = u * dc - n * (a.wr + SIDEWALK_OFFSET), u * dc + n * (a.wl + SIDEWALK_OFFSET)
+  m.crossings.append((_crossing_path(pa, pb, u), ci))
+  m.crossings.append((_crossing_path(pb, pa, u), ci))
+  if stop:
+    m.stop_signs.append((u * (ms + 0.5) + n * (a.wl + 1.0), list(inn)))
+  return _ArmRoads(out=out, inn=inn, right_edge=right_edge, left_edge=left_edge)
+
+
+def _junction_corners(m: _Map, rng, arms: list[_Arm], built: list[_ArmRoads]) -> None:
+  """Corners: arm k's left edge inward, a fillet, arm k+1's right edge outward (road on the left)."""
+  n_arms = len(arms)
   for k in range(n_arms):
     a, b = arms[k], arms[(k + 1) % n_arms]
-    fa, fb = a["left_edge"][-1], b["right_edge"][0]
-    fillet = geo.bezier(fa, -a["u"], fb, b["u"], 0.39)
-    piece = geo.resample(np.concatenate([a["left_edge"][:-1], fillet, b["right_edge"][1:]]))
+    ea, eb = built[k], built[(k + 1) % n_arms]
+    fa, fb = ea.left_edge[-1], eb.right_edge[0]
+    fillet = geo.bezier(fa, -a.u, fb, b.u, 0.39)
+    piece = geo.resample(np.concatenate([ea.left_edge[:-1], fillet, eb.right_edge[1:]]))
     m.edge(piece)
     m.sidewalks.append(geo.resample(geo.offset(piece, -SIDEWALK_OFFSET)))
     if rng.random() < 0.5:
       m.static_spots += [tuple(p) for p in _static_spots(piece, rng, int(rng.integers(1, 3)))]
-    _driveways(m, a["left_edge"], rng, int(rng.random() < 0.3))
-  # Connectors through the junction.
-  for k, a in enumerate(arms):
-    through_in = a["in"][int(a["bay"]):]
-    for j, b in enumerate(arms):
+    _driveways(m, ea.left_edge, rng, int(rng.random() < 0.3))
+
+
+def _junction_connectors(m: _Map, kind: str, arms: list[_Arm], built: list[_ArmRoads], stop_arms: set,
+                         m_edge: float, ms: float, junction: int) -> None:
+  """Connector lanes through the junction from every arm to every other one, linked to the arm lanes."""
+  signal = kind == "signal4"
+  for k, (a, ea) in enumerate(zip(arms, built)):
+    for j, (b, eb) in enumerate(zip(arms, built)):
       if j == k:
         continue
-      delta = (b["theta"] - a["theta"] - math.pi + math.pi) % (2 * math.pi) - math.pi
-      turn = TURN_STRAIGHT if abs(delta) < math.radians(35) else (TURN_LEFT if delta > 0 else TURN_RIGHT)
-      if turn == TURN_STRAIGHT:
-        pairs = [(through_in[-1 - r], b["out"][-1 - r] if r < len(b["out"]) else b["out"][0])
-                 for r in range(len(through_in))]
-        weight = 0.6
-      elif turn == TURN_LEFT:
-        pairs = [(a["in"][0], b["out"][0])]
-        weight = 0.2
-      else:
-        pairs = [(a["in"][-1], b["out"][-1])]
-        weight = 0.2
+      turn = _turn_between(a, b)
+      pairs, weight = _connector_pairs(a, ea, eb, turn)
       stop = k in stop_arms
-      if kind == "stopT":
-        prio = 1.0 if stop else (1.5 if turn == TURN_LEFT else 2.0)
-      elif kind == "stop4":
-        prio = 1.0
-      else:
-        prio = 1.0 if turn == TURN_LEFT else 2.0
+      prio = _connector_prio(kind, stop, turn)
       for li, lo in pairs:
-        pin, pout = m.lanes[li]["pts"], m.lanes[lo]["pts"]
-        # Straight across the crosswalk, a curve between the corner mouths, straight to the lane.
-        kk = 0.39 if turn != TURN_STRAIGHT else 0.33
-        pa = pin[-1] - a["u"] * (ms - m_edge)
-        pb = pout[0] - b["u"] * (ms - m_edge)
-        pts = np.concatenate([geo.straight(pin[-1], pa)[:-1], geo.bezier(pa, -a["u"], pb, b["u"], kk),
-                              geo.straight(pb, pout[0])[1:]])
-        c = m.lane(pts, LANE_SURFACE, min(a["speed"], b["speed"]), junction=junction, turn=turn, prio=prio,
-                   group=(a["r"] if signal else -1), arrow=(signal and a["bay"] and turn == TURN_LEFT),
+        pts = _connector_path(m.lanes[li]["pts"], m.lanes[lo]["pts"], a, b, turn, m_edge, ms)
+        c = m.lane(pts, LANE_SURFACE, min(a.speed, b.speed), junction=junction, turn=turn, prio=prio,
+                   group=(a.r if signal else -1), arrow=(signal and a.bay and turn == TURN_LEFT),
                    stop_ctrl=stop)
-        m.link(li, c, weight if not (a["bay"] and li == a["in"][0]) else 1.0)
+        m.link(li, c, weight if not (a.bay and li == ea.inn[0]) else 1.0)
         m.link(c, lo)
+
+
+def _turn_between(a: _Arm, b: _Arm) -> int:
+  """TURN_* of a drive in on arm a and out on arm b (straight within 35 degrees)."""
+  delta = (b.theta - a.theta - math.pi + math.pi) % (2 * math.pi) - math.pi
+  return TURN_STRAIGHT if abs(delta) < math.radians(35) else (TURN_LEFT if delta > 0 else TURN_RIGHT)
+
+
+def _connector_pairs(a: _Arm, ea: _ArmRoads, eb: _ArmRoads, turn: int):
+  """([(in lane, out lane)], route weight): through lanes pair up from the right (bays go straight on
+  only when no other lane does), lefts from the leftmost lane, rights from the rightmost."""
+  if turn == TURN_STRAIGHT:
+    through_in = ea.inn[int(a.bay):]
+    return [(through_in[-1 - r], eb.out[-1 - r] if r < len(eb.out) else eb.out[0])
+            for r in range(len(through_in))], 0.6
+  if turn == TURN_LEFT:
+    return [(ea.inn[0], eb.out[0])], 0.2
+  return [(ea.inn[-1], eb.out[-1])], 0.2
+
+
+def _connector_prio(kind: str, stop: bool, turn: int) -> float:
+  """Right of way of a connector (higher wins): the stop-controlled approach yields, lefts yield to the rest."""
+  if kind == "stopT":
+    return 1.0 if stop else (1.5 if turn == TURN_LEFT else 2.0)
+  if kind == "stop4":
+    return 1.0
+  return 1.0 if turn == TURN_LEFT else 2.0
+
+
+def _connector_path(pin, pout, a: _Arm, b: _Arm, turn: int, m_edge: float, ms: float) -> np.ndarray:
+  """Straight across the crosswalk, a curve between the corner mouths, straight to the lane."""
+  kk = 0.39 if turn != TURN_STRAIGHT else 0.33
+  pa = pin[-1] - a.u * (ms - m_edge)
+  pb = pout[0] - b.u * (ms - m_edge)
+  return np.concatenate([geo.straight(pin[-1], pa)[:-1], geo.bezier(pa, -a.u, pb, b.u, kk),
+                         geo.straight(pb, pout[0])[1:]])
 
 
 def _merge(m: _Map, rng) -> None:
