@@ -9,7 +9,7 @@ import dataclasses
 
 import ml_collections
 
-DISTRIBUTIONS = ("top_k", "full")
+DISTRIBUTIONS = ("top_k", "full", "closest_top_k")
 
 
 def rollout_config() -> ml_collections.ConfigDict:
@@ -20,7 +20,10 @@ def rollout_config() -> ml_collections.ConfigDict:
     top_k: size of the top-k set when distribution == 'top_k'.
     temperature: logits are divided by this before the softmax (> 0).
     distribution: the policy the rollouts sample from, and under which log-probs are computed:
-      'top_k' (the top_k logits, renormalised) or 'full' (the full softmax over the vocabulary).
+      'top_k' (the top_k logits, renormalised) or 'full' (the full softmax over the vocabulary);
+      'closest_top_k' is CAT-K's closed-loop training rollout, not a policy: among the top_k tokens
+      the one whose end box is nearest the log's next box (the most likely where the log has none),
+      log-probs under the full softmax (smart_catk.md 7.2).
     teacher_forced: the "log-replay policy": feed the tokenized log instead of samples.
     return_logits: also return the logits of every decision (debug / tests: R x A x 16 x V floats).
     heading_threshold: tokenizer heading cleaning (tokens.heading_threshold).
@@ -52,7 +55,7 @@ class RolloutConfig:
       raise ValueError(f"rollout.distribution={self.distribution!r} is not one of {DISTRIBUTIONS}")
     if self.num_rollouts < 1:
       raise ValueError(f"rollout.num_rollouts={self.num_rollouts} must be >= 1")
-    if self.distribution == "top_k" and self.top_k < 1:
+    if self.distribution in ("top_k", "closest_top_k") and self.top_k < 1:
       raise ValueError(f"rollout.top_k={self.top_k} must be >= 1")
     if not self.temperature > 0:
       raise ValueError(f"rollout.temperature={self.temperature} must be > 0")

@@ -200,7 +200,12 @@ def _rollout_scene(params, model: SmartPolicy, table: agent_tok.VocabTable, scen
       lp = sampling.log_prob(logits, idx, cfg)
       return (idx, ok, jnp.where(ok, lp, 0.0), at(replay.pos), at(replay.heading), at(replay.sub_pos),
               at(replay.sub_heading))
-    idx, lp = sampling.sample(logits, jax.random.fold_in(rkey, t), cfg)
+    if cfg.distribution == "closest_top_k":
+      at = lambda a: jax.lax.dynamic_index_in_dim(a, t + h, 1, keepdims=False)  # the log at token t+2
+      idx, lp = sampling.closest_among_top_k(logits, cfg.top_k, table, atype, pos, head, at(tokens.gt_pos_raw),
+                                             at(tokens.gt_head_raw), at(tokens.gt_valid_raw))
+    else:
+      idx, lp = sampling.sample(logits, jax.random.fold_in(rkey, t), cfg)
     ok = sim
     idx = jnp.where(ok, idx, 0)
     p6, h6 = agent_tok.token_poses(table, atype, idx, pos, head)  # [A, 6, 2], [A, 6]

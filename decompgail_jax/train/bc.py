@@ -69,6 +69,8 @@ def default_train_config() -> ml_collections.ConfigDict:
       dropout_prng="rbg",       # dropout masks' PRNG: rbg (XLA's bit generator) or threefry (smart_task.dropout_key)
       token_noise_k=1,          # SMART's noisy tokenization: sample among the k nearest tokens (1: off)
       token_noise_temperature=0.2,  # ... with logits -box distance (m) / temperature
+      closed_loop_k=0,          # CAT-K closed-loop SFT: train on the policy's own rollout, each decision the
+                                # top-k token nearest the log (0: off; CAT-K 32); targets lead back to the log
       init_checkpoint="",       # warm start: params of this workdir or shipped name (fresh optimizer and schedule)
       init_step=-1,             # ... at this step (-1: the latest)
   ))

@@ -75,6 +75,8 @@ def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
   """The SMART BC task over `config.train.train_cache` / `config.train.eval_cache` (cache folders)."""
   from decompgail_jax.models.policy import SmartPolicy, agent_inputs
   from decompgail_jax.models.presets import ModelConfig
+  from decompgail_jax.sim import rollout as rollout_lib
+  from decompgail_jax.sim.config import RolloutConfig
   from decompgail_jax.tokens import agent as agent_tok
   from decompgail_jax.tokens import map as map_tok
 
@@ -93,6 +95,19 @@ def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
   if noise_k < 1 or noise_k > vocab.size or not noise_temp > 0:
     raise UserError(f"config: train.token_noise_k={noise_k} must be in 1..{vocab.size} and "
                     f"train.token_noise_temperature={noise_temp} > 0")
+  closed_k = int(tcfg.get("closed_loop_k", 0))
+  if closed_k < 0 or closed_k > vocab.size or (closed_k and noise_k > 1):
+    raise UserError(f"config: train.closed_loop_k={closed_k} must be in 0..{vocab.size}, and 0 with "
+                    f"train.token_noise_k={noise_k} > 1 (one training chain at a time)")
+  # CAT-K's closed-loop SFT chain: the current policy's rollout, each decision the top-k token nearest the log.
+  closed_cfg = RolloutConfig(num_rollouts=1, top_k=max(closed_k, 1), distribution="closest_top_k",
+                             heading_threshold=heading_threshold)
+
+  def closed_loop_chain(params, scene, key):
+    """(pos [A, 18, 2], heading [A, 18], valid [A, 18], idx [A, 18]) of one closest-among-top-k rollout
+    (no gradient flows into it: the loss is the teacher-forced one over this chain)."""
+    ro = rollout_lib.rollout(jax.lax.stop_gradient(params), model, scene, key, closed_cfg, table)
+    return ro.pos[0], ro.heading[0], ro.valid[0], ro.idx[0]
 
   def scene_inputs(scene, noise=None):
     tokens = agent_tok.tokenize_scene(scene, table, heading_threshold, noise=noise)
@@ -113,9 +128,13 @@ def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
       if noise_k > 1:  # fold_in, not a third split: runs without noise keep their exact keys
         noise = agent_tok.TokenNoise(jax.random.fold_in(key, 3), noise_k, noise_temp)
     tokens, mt, inp = scene_inputs(scene, noise)
+    pos, heading, valid = tokens.pos, tokens.heading, tokens.valid
+    if train and closed_k:
+      pos, heading, valid, idx = closed_loop_chain(params, scene, jax.random.fold_in(key, 4))
+      inp = agent_inputs(tokens, table, scene.agent_shape, pos=pos, heading=heading, valid=valid, idx=idx)
     out = model.apply({"params": params}, mt, inp, deterministic=not train,
                       rngs={"dropout": dropout_key(drop_key, dropout_prng)} if train else {})
-    target, mask = agent_tok.recovery_targets(table, tokens.agent_type, tokens.pos, tokens.heading, tokens.valid,
+    target, mask = agent_tok.recovery_targets(table, tokens.agent_type, pos, heading, valid,
                                               tokens.gt_pos_raw, tokens.gt_head_raw, tokens.gt_valid_raw)
     mask = mask & scene.agent_mask[:, None] & scene_ok
     if train:
