@@ -332,7 +332,7 @@ def train_gail(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, 
   t0 = time.time()
   res = gail.train_and_evaluate(gail_config(cfg, spec, seed), workdir, init=bc_workdir, desc=f"{name} seed {seed}")
   if res.stopped_by is not None:
-    raise UserError(f"{workdir}: fine-tuning was stopped by signal {res.stopped_by}; rerun bin/demo to resume")
+    raise UserError(f"{workdir}: fine-tuning was stopped by signal {res.stopped_by} (checkpoint saved); rerun the same command to resume")
   log(f"{name} seed {seed}: {res.iteration} iterations ({time.time() - t0:.0f} s) -> {workdir}")
   return workdir, res.state.policy_params
 
