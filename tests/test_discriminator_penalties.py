@@ -19,7 +19,7 @@ from decompgail_jax.models.policy import SmartPolicy
 from decompgail_jax.models.testing import tiny_setup
 from decompgail_jax.rl import gail_batch as gb
 from decompgail_jax.rl import penalties
-from decompgail_jax.train.gail_config import GailLossConfig
+from decompgail_jax.rl.config import DiscLossConfig
 
 CFG = dl.DiscConfig(hidden_dim=32, num_heads=4, head_dim=8, num_freq_bands=8, mlp_embed_width=32, mlp_width=32,
                     num_temporal_layers=1, num_map_layers=1, num_blocks=1, time_window=4, pl2a_radius=30.0,
@@ -170,7 +170,7 @@ def test_penalties_wrt_continuous_inputs_over_valid_rows(kind):
 
   @jax.jit
   def gps(data):
-    return {k: gb.gradient_penalty(disc, params, data, GailLossConfig(gradient_penalty=k), jax.random.key(1))
+    return {k: gb.gradient_penalty(disc, params, data, DiscLossConfig(gradient_penalty=k), jax.random.key(1))
             for k in GP_KINDS}
 
   base = jax.device_get(gps(data))
@@ -213,7 +213,7 @@ def test_gradient_penalties_in_the_loss(kind):
   def run(params, data):  # loss values only (the parameter gradient is second order: checked once below)
     out = {}
     for k in kinds:
-      loss, aux = gb.disc_loss(params, disc, data, GailLossConfig(gradient_penalty=k), jax.random.key(1))
+      loss, aux = gb.disc_loss(params, disc, data, DiscLossConfig(gradient_penalty=k), jax.random.key(1))
       out[k] = (loss, aux["bce"], aux["gp"])
     return out
 
@@ -225,7 +225,7 @@ def test_gradient_penalties_in_the_loss(kind):
     np.testing.assert_allclose(loss, bce + gp, rtol=1e-6)  # weight 1
     np.testing.assert_allclose(bce, base["none"][1], rtol=1e-6)
   if kind == "decomposed":
-    g = jax.jit(jax.grad(lambda p: gb.disc_loss(p, disc, data, GailLossConfig(gradient_penalty="r1"),
+    g = jax.jit(jax.grad(lambda p: gb.disc_loss(p, disc, data, DiscLossConfig(gradient_penalty="r1"),
                                                 jax.random.key(1))[0]))(params)
     norm = float(np.sqrt(sum(np.sum(np.asarray(x) ** 2) for x in jax.tree.leaves(g))))
     assert np.isfinite(norm) and norm > 0

@@ -13,7 +13,7 @@ import pytest
 from decompgail_jax.configlib import load_config
 from decompgail_jax.models.agent_decoder import AgentInputs
 from decompgail_jax.rl import gail_batch as gb
-from decompgail_jax.train.gail_config import GailLossConfig
+from decompgail_jax.rl.config import DiscLossConfig
 
 import os
 
@@ -63,7 +63,7 @@ def _rewards(cfg, decomposed=True):
 
 
 def test_full_decompgail_reward_and_social_reward():
-  r, rs = _rewards(GailLossConfig())
+  r, rs = _rewards(DiscLossConfig())
   np.testing.assert_allclose(r, [R0, R1], rtol=1e-6)
   assert R0 == pytest.approx(4.191746, abs=1e-5)
   # r_S0 = r_0 + lambda r_1 = 4.191746 + 0.135335 * 1.631220 = 4.412508
@@ -84,8 +84,8 @@ def test_full_decompgail_reward_and_social_reward():
 ])
 def test_ablation_switches(variant, want_r, want_rs):
   cfg = load_config(os.path.join(ROOT, f"configs/decompgail.py:{variant}"))
-  lc = GailLossConfig.from_config(cfg.gail)
-  assert lc != GailLossConfig()  # the variant is one switch away from the default
+  lc = DiscLossConfig.from_config(cfg.gail)
+  assert lc != DiscLossConfig()  # the variant is one switch away from the default
   r, rs = _rewards(lc)
   np.testing.assert_allclose(r, want_r, rtol=1e-6)
   if want_rs is None:  # social reward as usual on the ablated agent rewards
@@ -101,7 +101,7 @@ def test_override_equals_variant():
 
 def test_ps_gail_reward_is_softplus_of_d():
   # PS-GAIL (no interaction head): r = -log(1 - D) = sp(logit); the interaction switches do not apply.
-  for lc in (GailLossConfig(), GailLossConfig(scene_realism=False)):
+  for lc in (DiscLossConfig(), DiscLossConfig(scene_realism=False)):
     r, rs = _rewards(dataclasses.replace(lc, social_weighting="none"), decomposed=False)
     np.testing.assert_allclose(r, [sp(1), sp(0)], rtol=1e-6)
 
@@ -111,12 +111,12 @@ def test_discriminator_loss_terms_follow_switches():
   # scene BCE with expert = policy scores: mean sp(-s) + mean sp(s) over the 4 valid agent steps
   # = (sp(-1) + sp(0)) / 2 + (sp(1) + sp(0)) / 2.
   scene_term = (sp(-1) + sp(0)) / 2 + (sp(1) + sp(0)) / 2
-  for lc, has_scene, has_inter in ((GailLossConfig(), True, True),
-                                   (GailLossConfig(scene_realism=False), False, True),
-                                   (GailLossConfig(interaction_realism=False), True, False)):
+  for lc, has_scene, has_inter in ((DiscLossConfig(), True, True),
+                                   (DiscLossConfig(scene_realism=False), False, True),
+                                   (DiscLossConfig(interaction_realism=False), True, False)):
     es, ei, we = gb._terms(s, lc)
     assert (es is not None) == has_scene and (ei is not None) == has_inter
-  es, _, _ = gb._terms(s, GailLossConfig(interaction_realism=False))
+  es, _, _ = gb._terms(s, DiscLossConfig(interaction_realism=False))
   from decompgail_jax.rl.rewards import discriminator_bce
   loss, aux = discriminator_bce(es, es, None, None, None, None, s.valid, s.valid)
   assert float(loss) == pytest.approx(scene_term, rel=1e-6)

@@ -18,6 +18,7 @@ from decompgail_jax.data import cache
 from decompgail_jax.data.loader import SceneLoader
 from decompgail_jax.data.scene import Scene, dummy_scene
 from decompgail_jax.models.policy import SmartPolicy, fast_init
+from decompgail_jax.rl.config import DiscLossConfig, PolicyLossConfig
 from decompgail_jax.tokens import agent as agent_tok
 from decompgail_jax.train import checkpointing, gail, mesh as mesh_lib, metrics_log, optim
 from decompgail_jax.train.bc import default_train_config
@@ -215,7 +216,9 @@ def test_stage_specs_share_what_methods_share():
   specs = {v: gail.GailSpec.from_config(load_config(os.path.join(ROOT, f), ov))
            for v, f, ov in (("decomp", "configs/decompgail.py:x", []), ("ps5", "configs/ps_gail.py:x,k5", []),
                             ("clip", "configs/decompgail.py:x", ["gail.clip=0.3"]),
-                            ("social", "configs/decompgail.py:x", ["gail.social_weighting=none"]))}
+                            ("social", "configs/decompgail.py:x", ["gail.social_weighting=none"]),
+                            ("gamma", "configs/decompgail.py:x", ["gail.gamma=0.9"]),
+                            ("map", "configs/decompgail.py:x", ["gail.unfreeze_map=True"]))}
   c, d, p = gail.stage_specs(specs["decomp"])
   c5, d5, p5 = gail.stage_specs(specs["ps5"])
   assert c == c5 and p == p5 and d != d5
@@ -223,6 +226,11 @@ def test_stage_specs_share_what_methods_share():
   assert cc == c and dc == d and pc != p
   cs, ds, ps = gail.stage_specs(specs["social"])
   assert cs == c and ps == p and ds != d
+  # GAE is the discriminator stage's (with the rewards); the map encoder's freeze is the policy stage's
+  cg, dg, pg = gail.stage_specs(specs["gamma"])
+  assert cg == c and pg == p and dg != d and dg.disc_loss.gamma == 0.9
+  cm, dm, pm = gail.stage_specs(specs["map"])
+  assert cm == c and dm == d and pm != p and pm.policy_loss.unfreeze_map
   # disc.runtime_k: PS-GAIL's neighbour counts share one discriminator stage (k passed at run time).
   ps = lambda k, ov: gail.GailSpec.from_config(load_config(os.path.join(ROOT, f"configs/ps_gail.py:x,{k}"), ov))
   assert gail.stage_specs(ps("k5", []))[1] != gail.stage_specs(ps("all", []))[1]
@@ -233,6 +241,16 @@ def test_stage_specs_share_what_methods_share():
   cn, dn, pn = gail.stage_specs(gail.GailSpec.from_config(load_config(os.path.join(ROOT, "configs/decompgail.py:x"),
                                                                       ["gail.bc_token_noise_k=16"])))
   assert cn != c and cn.bc_noise_k == 16 and dn == d and pn == p
+
+
+def test_loss_configs_read_the_gail_section():
+  """The two stages' loss configs split `config.gail`'s loss fields, each at its default there."""
+  g = load_config(os.path.join(ROOT, "configs/decompgail.py:x")).gail
+  assert DiscLossConfig.from_config(g) == DiscLossConfig() and PolicyLossConfig.from_config(g) == PolicyLossConfig()
+  names = [f.name for cls in (DiscLossConfig, PolicyLossConfig) for f in dataclasses.fields(cls)]
+  assert len(set(names)) == len(names)
+  with pytest.raises(ValueError, match="gail.social_weighting='max'"):
+    DiscLossConfig(social_weighting="max")
 
 
 def test_bc_noise_changes_the_bc_term_only(world):

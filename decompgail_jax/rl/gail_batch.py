@@ -9,7 +9,7 @@ step t sees the token taken at step t. Everything arrives and leaves as logits.
 
   data = jax.vmap(lambda s, r: prepare_scene(policy_params, model, table, s, r))(scenes, rollouts)
   expert, policy = disc_scores(disc, disc_params, data)      # Scores [S, A, D] / [S, R, A, D]
-  r, r_social = rewards(policy, data.policy, loss_cfg)             # [S, R, A, D]
+  r, r_social = rewards(policy, data.policy, disc_loss_cfg)        # [S, R, A, D]
 """
 from __future__ import annotations
 
@@ -25,13 +25,13 @@ from decompgail_jax.models.map_encoder import MapFeatures
 from decompgail_jax.models.policy import SmartPolicy, agent_inputs
 from decompgail_jax.rl import penalties, ppo
 from decompgail_jax.rl import rewards as rw
+from decompgail_jax.rl.config import DiscLossConfig, PolicyLossConfig
 from decompgail_jax.sim import sampling
 from decompgail_jax.sim.config import RolloutConfig
 from decompgail_jax.sim.rollout import NUM_HISTORY_TOKENS, RolloutOutput
 from decompgail_jax.tokens import agent as agent_tok
 from decompgail_jax.tokens import map as map_tok
 from decompgail_jax.tokens.map import MapTokens
-from decompgail_jax.train.gail_config import GailLossConfig
 
 H0 = NUM_HISTORY_TOKENS  # first scored token step (2)
 
@@ -142,12 +142,12 @@ def disc_scores(disc, params, data: SceneData, limit=None) -> tuple[Scores, Scor
   return scored(e, data.valid_expert), scored(p, data.valid_policy)
 
 
-def interaction_weights(s: Scores, cfg: GailLossConfig):
+def interaction_weights(s: Scores, cfg: DiscLossConfig):
   """w_ij [..., A, D, K] (decay alpha exp(-d/beta) or mean), 0 on padded pairs."""
   return rw.pair_weights(s.pair_dist, s.pair_mask, cfg.interaction_weighting, cfg.w_alpha, cfg.w_beta)
 
 
-def _terms(s: Scores, cfg: GailLossConfig):
+def _terms(s: Scores, cfg: DiscLossConfig):
   """(scene logits or None, interaction logits or None, weights or None) under the ablation switches."""
   decomposed = s.inter_logit is not None
   scene = s.scene_logit if (cfg.scene_realism or not decomposed) else None
@@ -156,7 +156,7 @@ def _terms(s: Scores, cfg: GailLossConfig):
   return scene, None, None
 
 
-def step_logit(out: DiscOutput, valid, cfg: GailLossConfig):
+def step_logit(out: DiscOutput, valid, cfg: DiscLossConfig):
   """Per agent step, all T steps: the weighted sum of the enabled logit terms, 0 where not scored.
 
   (what gradient penalties differentiate: f32 [..., A, T]; valid bool [..., A, D]). The weights
@@ -192,7 +192,7 @@ def _penalty_sequences(data: SceneData, kind: str):
   return both, data.valid_policy & data.valid_expert[:, None], x_real, x_fake
 
 
-def gradient_penalty(disc, params, data: SceneData, cfg: GailLossConfig, key, limit=None) -> jnp.ndarray:
+def gradient_penalty(disc, params, data: SceneData, cfg: DiscLossConfig, key, limit=None) -> jnp.ndarray:
   """cfg.gradient_penalty w.r.t. the discriminator's continuous inputs (`continuous_inputs`: each
   agent step's pose and token box; the graph, motion and edge features are recomputed from them).
 
@@ -224,7 +224,7 @@ def gradient_penalty(disc, params, data: SceneData, cfg: GailLossConfig, key, li
   return penalties.gradient_penalty(kind, d_fn, flat(x_real), flat(x_fake), key, rows_valid, mix)
 
 
-def disc_loss(params, disc, data: SceneData, cfg: GailLossConfig, key, limit=None) -> tuple[jnp.ndarray, dict]:
+def disc_loss(params, disc, data: SceneData, cfg: DiscLossConfig, key, limit=None) -> tuple[jnp.ndarray, dict]:
   """BCE (expert 1, policy 0; interaction terms weighted by w_ij) + gp_weight x gradient penalty.
 
   limit: the discriminator's runtime neighbour cap (`discriminator.pair_graph`), or None.
@@ -244,7 +244,7 @@ def disc_loss(params, disc, data: SceneData, cfg: GailLossConfig, key, limit=Non
 # ------------------------------------------------------------------------------------------------
 # Rewards.
 
-def social_graph(policy_inputs: AgentInputs, valid, cfg: GailLossConfig):
+def social_graph(policy_inputs: AgentInputs, valid, cfg: DiscLossConfig):
   """The social reward's neighbour set over rollouts `policy_inputs` [S, R, A, T] (valid [S, R, A, D]):
   (idx i32, mask bool, dist f32) [S, R, A, D, K]."""
   g = jax.vmap(jax.vmap(lambda inp: pair_graph(inp.pos.astype(jnp.float32), inp.heading.astype(jnp.float32),
@@ -253,7 +253,7 @@ def social_graph(policy_inputs: AgentInputs, valid, cfg: GailLossConfig):
   return g.idx[..., H0:, :], mask, g.rel[..., H0:, :, 0]
 
 
-def rewards(policy: Scores, policy_inputs: AgentInputs, cfg: GailLossConfig) -> tuple[jnp.ndarray, jnp.ndarray]:
+def rewards(policy: Scores, policy_inputs: AgentInputs, cfg: DiscLossConfig) -> tuple[jnp.ndarray, jnp.ndarray]:
   """(agent reward r, social reward r_S) f32 [S, R, A, D], 0 where not valid.
 
   policy: the rollouts' Scores [S, R, A, D]; policy_inputs: their sequences (`SceneData.policy`).
@@ -274,7 +274,7 @@ def _entropy(logits):
   return -jnp.sum(jnp.exp(logp) * logp, -1)
 
 
-def policy_loss(params, model: SmartPolicy, data: SceneData, adv, returns, cfg: GailLossConfig,
+def policy_loss(params, model: SmartPolicy, data: SceneData, adv, returns, cfg: PolicyLossConfig,
                 rcfg: RolloutConfig) -> tuple[jnp.ndarray, dict]:
   """PPO clipped surrogate + value_weight x value loss + bc_weight x BC cross-entropy - entropy bonus.
 

@@ -48,6 +48,7 @@ from decompgail_jax.models.presets import ModelConfig
 from decompgail_jax.rl import gae as gae_lib
 from decompgail_jax.rl import gail_batch as gb
 from decompgail_jax.rl import ppo
+from decompgail_jax.rl.config import DiscLossConfig, PolicyLossConfig
 from decompgail_jax.sim import rollout as rollout_lib
 from decompgail_jax.sim.config import RolloutConfig
 from decompgail_jax.tokens import agent as agent_tok
@@ -55,7 +56,6 @@ from decompgail_jax.tokens import map as map_tok
 from decompgail_jax.train import checkpointing, mesh as mesh_lib, metrics_log, optim
 from decompgail_jax.train import resume_guard, workdir_lock
 from decompgail_jax.train.bc import StopSignals, TrainingDivergedError
-from decompgail_jax.train.gail_config import GailLossConfig
 from decompgail_jax.xla_options import compiler_options, rollout_compiler_options
 
 _log = logging.getLogger(__name__)
@@ -82,7 +82,9 @@ class GailSpec:
   model: ModelConfig
   disc: disc_lib.DiscConfig
   rollout: RolloutConfig
-  loss: GailLossConfig
+  # two fields, as the two optimizers: each belongs to one stage, which `stage_specs` keeps whole
+  disc_loss: DiscLossConfig      # the discriminator stage's: its loss, rewards, GAE
+  policy_loss: PolicyLossConfig  # the policy stage's: PPO + value + BC
   policy_optim: optim.OptimConfig
   disc_optim: optim.OptimConfig
   heading_threshold: float = 1.5
@@ -94,7 +96,8 @@ class GailSpec:
     g = config.gail
     try:
       return cls(model=ModelConfig.from_config(config.model), disc=disc_lib.DiscConfig.from_config(config.disc),
-                 rollout=RolloutConfig.from_config(config.rollout), loss=GailLossConfig.from_config(g),
+                 rollout=RolloutConfig.from_config(config.rollout),
+                 disc_loss=DiscLossConfig.from_config(g), policy_loss=PolicyLossConfig.from_config(g),
                  policy_optim=optim.OptimConfig.from_config(g.policy_optim, int(g.num_iterations)),
                  disc_optim=optim.OptimConfig.from_config(g.disc_optim, int(g.num_iterations)),
                  heading_threshold=float(config.tokens.heading_threshold),
@@ -107,7 +110,7 @@ class GailSpec:
 def policy_tx(spec: GailSpec) -> optax.GradientTransformation:
   """The policy's AdamW; with a frozen map encoder its params get exactly zero updates (no decay)."""
   tx = optim.make_optimizer(spec.policy_optim)
-  if spec.loss.unfreeze_map:
+  if spec.policy_loss.unfreeze_map:
     return tx
   labels = lambda params: {k: jax.tree.map(lambda _: "frozen" if k == "map_encoder" else "train", v)
                            for k, v in params.items()}
@@ -184,7 +187,7 @@ def disc_update(disc_params, disc_opt_state, data: gb.SceneData, key, *, spec: G
   scored = {"reward": the agent reward r [S, R, A, D], "policy": the rollouts' `gb.Scores`}, both
   from the discriminator before its update (what the figures colour agents by)."""
   disc = disc_lib.make_discriminator(spec.disc, spec.model)
-  lc = spec.loss
+  lc = spec.disc_loss
   (d_loss, d_aux), d_grads = jax.value_and_grad(gb.disc_loss, has_aux=True)(disc_params, disc, data, lc, key,
                                                                             limit)
   d_updates, d_opt = disc_tx(spec).update(d_grads, disc_opt_state, disc_params)
@@ -214,7 +217,7 @@ def policy_update(policy_params, policy_opt_state, data: gb.SceneData, adv, ret,
   """Stage 4: one PPO + value + BC update of the policy. Returns (params, opt_state, metrics)."""
   model = SmartPolicy(spec.model)
   (p_loss, p_aux), p_grads = jax.value_and_grad(gb.policy_loss, has_aux=True)(
-      policy_params, model, data, adv, ret, spec.loss, spec.rollout)
+      policy_params, model, data, adv, ret, spec.policy_loss, spec.rollout)
   p_updates, p_opt = policy_tx(spec).update(p_grads, policy_opt_state, policy_params)
   policy_params = optax.apply_updates(policy_params, p_updates)
   metrics = {
@@ -246,13 +249,6 @@ def gail_iteration(state: GailState, batch, table: agent_tok.VocabTable, *, spec
   return new_state, {**metrics, **p_metrics}
 
 
-# Each stage is keyed by the settings it reads only, so fine-tunes that differ in the discriminator
-# alone (DecompGAIL, PS-GAIL with any K) share the compiled rollout and policy update.
-_DISC_ONLY = ("scene_realism", "interaction_realism", "interaction_weighting", "social_weighting", "w_alpha",
-              "w_beta", "lambda_alpha", "lambda_beta", "social_k", "social_radius", "gradient_penalty", "gp_weight",
-              "gamma", "gae_lambda", "normalize_advantages")
-
-
 def neighbour_limit(spec: GailSpec) -> int:
   """The runtime neighbour cap the discriminator stage gets: k_neighbours (<= 0: no cap)."""
   k = int(spec.disc.k_neighbours)
@@ -262,21 +258,21 @@ def neighbour_limit(spec: GailSpec) -> int:
 def stage_specs(spec: GailSpec) -> tuple[GailSpec, GailSpec, GailSpec]:
   """(collect, disc_update, policy_update) specs: `spec` with the fields a stage never reads reset
   to one canonical value; with `disc.runtime_k` the discriminator's k_neighbours too (the stage
-  gets it at run time, `neighbour_limit`)."""
+  gets it at run time, `neighbour_limit`). Keyed by what they read only, fine-tunes that differ in
+  the discriminator alone (DecompGAIL, PS-GAIL with any K) share the compiled rollout and policy update."""
   canon_disc = disc_lib.DiscConfig()
-  canon_loss = GailLossConfig()
+  canon_dl, canon_pl = DiscLossConfig(), PolicyLossConfig()
   canon_opt = optim.OptimConfig()
   canon_heading = GailSpec.__dataclass_fields__["heading_threshold"].default
   canon_noise = {f: GailSpec.__dataclass_fields__[f].default for f in ("bc_noise_k", "bc_noise_temperature")}
-  loss_policy = dataclasses.replace(spec.loss, **{f: getattr(canon_loss, f) for f in _DISC_ONLY})
-  loss_disc = dataclasses.replace(canon_loss, **{f: getattr(spec.loss, f) for f in _DISC_ONLY})
-  c = dataclasses.replace(spec, disc=canon_disc, loss=canon_loss, policy_optim=canon_opt, disc_optim=canon_opt)
+  c = dataclasses.replace(spec, disc=canon_disc, disc_loss=canon_dl, policy_loss=canon_pl, policy_optim=canon_opt,
+                          disc_optim=canon_opt)
   disc = dataclasses.replace(spec.disc, k_neighbours=0) if spec.disc.runtime_k else spec.disc
   # a policy-backbone discriminator is built from config.model: the stage reads it then
   d_model = spec.model if spec.disc.backbone == "policy" else ModelConfig()
-  d = dataclasses.replace(spec, model=d_model, rollout=RolloutConfig(), disc=disc, loss=loss_disc,
+  d = dataclasses.replace(spec, model=d_model, rollout=RolloutConfig(), disc=disc, policy_loss=canon_pl,
                           policy_optim=canon_opt, heading_threshold=canon_heading, **canon_noise)
-  p = dataclasses.replace(spec, disc=canon_disc, loss=loss_policy, disc_optim=canon_opt,
+  p = dataclasses.replace(spec, disc=canon_disc, disc_loss=canon_dl, disc_optim=canon_opt,
                           heading_threshold=canon_heading, **canon_noise)
   return c, d, p
 

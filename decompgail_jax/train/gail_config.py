@@ -1,5 +1,5 @@
-"""GAIL fine-tuning settings: the ConfigDict builder behind configs/decompgail.py and configs/ps_gail.py,
-and the frozen, hashable `GailLossConfig` the jitted iteration takes as a static.
+"""GAIL fine-tuning settings: the ConfigDict builder behind configs/decompgail.py and configs/ps_gail.py
+(the loss fields' defaults and meaning: `rl.config`'s `DiscLossConfig` and `PolicyLossConfig`).
 
 `gail_config(arg, kind)` parses `arg` = comma-separated tokens: the first is the cache root (holding
 `training/` and `validation/` bin/preprocess caches; default "cache") unless it is a variant name,
@@ -26,6 +26,7 @@ import ml_collections
 
 from decompgail_jax.data.config import default_data_config, womd_data_config
 from decompgail_jax.models.presets import model_config
+from decompgail_jax.rl.config import DiscLossConfig, PolicyLossConfig
 from decompgail_jax.sim.config import rollout_config
 from decompgail_jax.tokens.config import synthetic_tokens_config
 
@@ -34,7 +35,6 @@ VARIANTS = PRESETS + ("no_scene", "no_interaction", "mean_interaction", "no_soci
                       "r2", "unfreeze_map", "k5", "k10", "all", "policy_backbone")
 # Variants that set the same fields to different values: at most one of each group per config.
 EXCLUSIVE = (PRESETS, ("no_social", "mean_social"), ("wgan_gp", "r1", "r2"), ("k5", "k10", "all"))
-PENALTIES = ("none", "wgan_gp", "r1", "r2")
 
 
 def optim_section(lr: float) -> ml_collections.ConfigDict:
@@ -55,7 +55,8 @@ def disc_section(hidden: int, heads: int, head_dim: int, kind: str) -> ml_collec
 
 
 def gail_section() -> ml_collections.ConfigDict:
-  """`config.gail`: the loop, the losses (paper Table 3) and the ablation switches."""
+  """`config.gail`: the loop, and the losses (paper Table 3) and ablation switches (the fields of
+  `DiscLossConfig` and `PolicyLossConfig`, at their defaults)."""
   return ml_collections.ConfigDict(dict(
       train_cache="", eval_cache="", seed=1234, init_step="best",
       global_batch=8,                 # scenes per iteration over all devices (the paper: 80)
@@ -66,19 +67,10 @@ def gail_section() -> ml_collections.ConfigDict:
       # (the policy's rewards are near-noise until it separates expert from policy samples)
       disc_steps=1, disc_warmup_iterations=0,
       fast_compile=False,             # XLA opt level 0 for the iteration (CPU smoke runs: faster compile)
-      # reward / discriminator decomposition (Table 2 ablations)
-      scene_realism=True, interaction_realism=True,
-      interaction_weighting="decay",  # decay: w_ij = w_alpha exp(-d/w_beta); mean: 1/|N_i|
-      social_weighting="decay",       # decay: lambda_ij = lambda_alpha exp(-d/lambda_beta); mean; none
-      w_alpha=10.0, w_beta=2.5, lambda_alpha=1.0, lambda_beta=2.5,
-      social_k=0, social_radius=60.0,  # neighbour set of the social reward (k <= 0: every agent in range)
-      gradient_penalty="none", gp_weight=1.0,
-      # social PPO
-      gamma=0.99, gae_lambda=0.95, clip=0.2, value_weight=1e-3, bc_weight=1.0, entropy_weight=0.0,
-      normalize_advantages=True, label_smoothing=0.1,
+      # the discriminator stage's loss, rewards (Table 2 ablations) and GAE; the policy's social PPO + BC
+      **dataclasses.asdict(DiscLossConfig()), **dataclasses.asdict(PolicyLossConfig()),
       # the BC term's tokenization: SMART's noisy one (k > 1) for a policy pretrained with it (bc_nano_synthetic: 16)
       bc_token_noise_k=1, bc_token_noise_temperature=0.2,
-      unfreeze_map=False,
       policy_optim=optim_section(5e-5), disc_optim=optim_section(1e-4),
   ))
 
@@ -186,40 +178,3 @@ def gail_config(arg: str | None, kind: str = "decomposed") -> ml_collections.Con
   c.gail.eval_cache = os.path.join(root, "validation")
   return c
 
-
-@dataclasses.dataclass(frozen=True)
-class GailLossConfig:
-  """The static part of `config.gail` that the jitted iteration reads (see `gail_section`)."""
-  scene_realism: bool = True
-  interaction_realism: bool = True
-  interaction_weighting: str = "decay"
-  social_weighting: str = "decay"
-  w_alpha: float = 10.0
-  w_beta: float = 2.5
-  lambda_alpha: float = 1.0
-  lambda_beta: float = 2.5
-  social_k: int = 0
-  social_radius: float = 60.0
-  gradient_penalty: str = "none"
-  gp_weight: float = 1.0
-  gamma: float = 0.99
-  gae_lambda: float = 0.95
-  clip: float = 0.2
-  value_weight: float = 1e-3
-  bc_weight: float = 1.0
-  entropy_weight: float = 0.0
-  normalize_advantages: bool = True
-  label_smoothing: float = 0.1
-  unfreeze_map: bool = False
-
-  def __post_init__(self):
-    if self.interaction_weighting not in ("decay", "mean"):
-      raise ValueError(f"gail.interaction_weighting={self.interaction_weighting!r} is not 'decay' or 'mean'")
-    if self.social_weighting not in ("decay", "mean", "none"):
-      raise ValueError(f"gail.social_weighting={self.social_weighting!r} is not 'decay', 'mean' or 'none'")
-    if self.gradient_penalty not in PENALTIES:
-      raise ValueError(f"gail.gradient_penalty={self.gradient_penalty!r} is not one of {PENALTIES}")
-
-  @classmethod
-  def from_config(cls, g) -> "GailLossConfig":
-    return cls(**{f.name: g[f.name] for f in dataclasses.fields(cls)})
