@@ -3,7 +3,7 @@ import ml_collections
 import pytest
 
 from decompgail_jax.errors import UserError
-from decompgail_jax.train import resume_guard
+from decompgail_jax.train import checkpointing, resume_guard
 
 
 def _cfg(**train):
@@ -14,7 +14,7 @@ def _cfg(**train):
 
 
 def test_changes_are_listed_field_by_field_and_free_fields_ignored():
-  stored = resume_guard._as_json(_cfg())
+  stored = checkpointing.config_to_json(_cfg())
   cur = _cfg(learning_rate=5e-4, log_every=1)
   cur.data.loader.read_threads = 8
   cur.data.max_agents = 16
@@ -25,7 +25,7 @@ def test_changes_are_listed_field_by_field_and_free_fields_ignored():
 
 
 def test_fields_the_checkpoint_predates_are_not_compared():
-  stored = resume_guard._as_json(_cfg())
+  stored = checkpointing.config_to_json(_cfg())
   del stored["train"]["num_steps"]
   cur = _cfg(num_steps=99)
   cur.train.new_field = 3
@@ -33,7 +33,7 @@ def test_fields_the_checkpoint_predates_are_not_compared():
 
 
 def test_check_resume_raises_one_line_unless_allowed():
-  stored = resume_guard._as_json(_cfg())
+  stored = checkpointing.config_to_json(_cfg())
   cur = _cfg(learning_rate=1.0, num_steps=1, sizes=(3,), extra=0)
   cur.data.max_agents, cur.data.loader.read_threads = 1, 1
   with pytest.raises(UserError) as e:

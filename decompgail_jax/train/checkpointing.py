@@ -202,7 +202,7 @@ class Checkpointer:
     self.directory = os.path.join(os.path.abspath(os.fspath(workdir)), CHECKPOINT_SUBDIR)
     self.vocab_hash = str(vocab_hash)
     self.best_metric, self.best_mode = best_metric, best_mode
-    self._config_json = _config_to_json(config)
+    self._config_json = config_to_json(config)
     policies = [ocm.LatestN(n=max(1, int(keep)))]
     if keep_best > 0:
       policies.append(ocm.BestN(get_metric_fn=_metric_fn(best_metric), reverse=best_mode == "min",
@@ -384,7 +384,8 @@ class Checkpointer:
                                      f"(NaN or inf); refusing to restore it")
 
 
-def _config_to_json(config: Any) -> dict:
+def config_to_json(config: Any) -> dict:
+  """The config as the JSON dict stored with every checkpoint ({} for None)."""
   if config is None:
     return {}
   if hasattr(config, "to_json_best_effort"):

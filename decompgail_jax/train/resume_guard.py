@@ -10,10 +10,10 @@ not compared.
 """
 from __future__ import annotations
 
-import json
 from typing import Any, Iterable
 
 from decompgail_jax.errors import UserError
+from decompgail_jax.train import checkpointing
 
 # Dotted prefixes that may differ on resume (a prefix covers its subtree).
 BC_FREE = ("train.log_every", "train.eval_every", "train.eval_max_batches", "train.checkpoint_every", "train.keep",
@@ -34,17 +34,11 @@ def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
   return {prefix: tree}
 
 
-def _as_json(config: Any) -> dict:
-  if hasattr(config, "to_json_best_effort"):
-    return json.loads(config.to_json_best_effort())
-  return json.loads(json.dumps(config, default=str))
-
-
 def config_changes(stored: dict, current: Any, free: Iterable[str]) -> list[tuple[str, Any, Any]]:
   """[(dotted field, stored value, current value)] for the fields that differ, in sorted order,
   leaving out `free` prefixes and fields the stored config does not have."""
   free = tuple(free)
-  old, new = _flatten(stored or {}), _flatten(_as_json(current))
+  old, new = _flatten(stored or {}), _flatten(checkpointing.config_to_json(current))
   is_free = lambda k: any(k == f or k.startswith(f + ".") for f in free)
   return [(k, old[k], new.get(k, "<absent>")) for k in sorted(old)
           if k in new and old[k] != new[k] and not is_free(k)]
