@@ -49,6 +49,10 @@ def test_compare_margin_is_twice_the_larger_spread():
   assert "one run each side" in report.compare("x", [_ev(0.71)], [_ev(0.70)])
   assert "collision likelihood 0.9000" in report.compare("c", [_ev(0.7, coll=0.9)], [_ev(0.7, coll=0.6)],
                                                         report.COLLISION, "collision likelihood")
+  # a fine-tune needs its own seed spread: one seed against BC's rollout-seed spread is no verdict
+  line = report.compare("one seed", [_ev(0.80)], [_ev(0.70), _ev(0.70)], min_a=2)
+  assert "not testable yet (DecompGAIL needs >= 2 seeds, has 1" in line and "supported" not in line
+  assert "PS needs >= 2 seeds, has 1" in report.compare("x", a, [_ev(0.7)], b_name="PS", min_a=2, min_b=2)
 
 
 def _write_results(out, methods):
@@ -92,6 +96,11 @@ def test_report_tables_claims_and_figures(tmp_path):
   assert line("above PS-GAIL (5)").split(": ")[1] == "supported"
   assert "not distinguishable" in line("above w/o social")  # 0.003 < 2 x 0.0082
   assert line("spread than PS-GAIL (5)").split(": ")[1] == "supported"  # 0.1 vs 0.3, no seed spread
+  one = str(tmp_path / "one")
+  _write_results(one, {"DecompGAIL": {0: 0.80}, "PS-GAIL (5)": {0: 0.745}})
+  text = open(report.write_report(one, _cfg(f"out_dir={one}"), total_runs=14)[0]).read()
+  claims = text[text.index("## What the numbers support"):]
+  assert "supported" not in claims.replace("not testable", "") and claims.count("not testable yet") == 4
   for p in paths[1:]:
     with open(p, "rb") as f:
       assert f.read(8) == b"\x89PNG\r\n\x1a\n"

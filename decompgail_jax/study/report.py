@@ -48,12 +48,20 @@ def _ms(evals: Sequence[dict], where) -> tuple[float, float, int]:
   return float(v.mean()), float(v.std()), len(v)
 
 
-def compare(name: str, a: Sequence[dict], b: Sequence[dict], where=META, what="meta-metric", b_name="BC") -> str:
-  """One claim 'a > b': supported when the gap of the means exceeds twice the larger spread (and MIN_GAP)."""
+def compare(name: str, a: Sequence[dict], b: Sequence[dict], where=META, what="meta-metric", b_name="BC",
+            min_a: int = 1, min_b: int = 1, a_name: str = "DecompGAIL") -> str:
+  """One claim 'a > b': supported when the gap of the means exceeds twice the larger spread (and MIN_GAP).
+
+  min_a / min_b: the runs (training seeds) a side needs before a verdict; with fewer, a fine-tune's
+  seed-to-seed spread is unmeasured and the line says the claim is not testable yet."""
   (ma, sa, na), (mb, sb, nb) = _ms(a, where), _ms(b, where)
   gap, margin = ma - mb, max(2.0 * max(sa, sb), MIN_GAP)
   few = " (one run each side: no spread measured, so the margin is the floor)" if na == 1 and nb == 1 else ""
-  if abs(gap) <= margin:
+  short = [f"{n} needs >= {k} seeds, has {m}" for n, k, m in ((a_name, min_a, na), (b_name, min_b, nb)) if m < k]
+  if short:
+    v = f"not testable yet ({'; '.join(short)}: seed-to-seed noise unmeasured)"
+    few = ""
+  elif abs(gap) <= margin:
     v = "not distinguishable from noise"
   else:
     v = "supported" if gap > 0 else "NOT supported (the opposite holds)"
@@ -66,18 +74,22 @@ def claims(res: dict, main: Sequence[str], ablations: Sequence[str]) -> str:
   evals = {m: [e for _, e, _ in v] for m, v in runs.items()}
   out = []
   if "DecompGAIL" in evals and bc:
-    out.append(compare("DecompGAIL above BC on the meta-metric (paper Table 1)", evals["DecompGAIL"], bc))
+    # BC's spread is over rollout seeds of one model; the fine-tune's must be over training seeds.
+    out.append(compare("DecompGAIL above BC on the meta-metric (paper Table 1)", evals["DecompGAIL"], bc, min_a=2))
     out.append(compare("DecompGAIL above BC on collision likelihood", evals["DecompGAIL"], bc, COLLISION,
-                       "collision likelihood"))
+                       "collision likelihood", min_a=2))
   for m in main:
     if m != "DecompGAIL" and m in evals and "DecompGAIL" in evals:
-      out.append(compare(f"DecompGAIL above {m} (paper Q1)", evals["DecompGAIL"], evals[m], b_name=m))
+      out.append(compare(f"DecompGAIL above {m} (paper Q1)", evals["DecompGAIL"], evals[m], b_name=m,
+                         min_a=2, min_b=2))
   if "PS-GAIL (5)" in evals and "PS-GAIL (all)" in evals:
     out.append(compare("PS-GAIL degrades as its neighbourhood grows (5 above all)", evals["PS-GAIL (5)"],
-                       evals["PS-GAIL (all)"], b_name="PS-GAIL (all)"))
-  for m in ablations:
+                       evals["PS-GAIL (all)"], b_name="PS-GAIL (all)", min_a=2, min_b=2,
+                       a_name="PS-GAIL (5)"))
+  for m in ablations:  # one seed per ablation (the issue's minimum): DecompGAIL's seed spread is the margin
     if m in evals and "DecompGAIL" in evals:
-      out.append(compare(f"the full DecompGAIL above {m} (paper Table 2)", evals["DecompGAIL"], evals[m], b_name=m))
+      out.append(compare(f"the full DecompGAIL above {m} (paper Table 2)", evals["DecompGAIL"], evals[m], b_name=m,
+                         min_a=2))
   # Stability (Figure 3): the discriminator's policy-score spread over the second half of training.
   def late(log):
     v = [r["disc/policy_score_std"] for r in log if "disc/policy_score_std" in r]
@@ -89,7 +101,8 @@ def claims(res: dict, main: Sequence[str], ablations: Sequence[str]) -> str:
         p = [late(log) for _, _, log in runs[m]]
         dm, pm = float(np.mean(d)), float(np.mean(p))
         margin = 2.0 * max(float(np.std(d)), float(np.std(p)))
-        v = ("supported" if pm - dm > margin else "NOT supported" if dm - pm > margin else "not distinguishable")
+        v = ("not testable yet (needs >= 2 seeds each)" if min(len(d), len(p)) < 2 else
+             "supported" if pm - dm > margin else "NOT supported" if dm - pm > margin else "not distinguishable")
         out.append(f"- **Lower discriminator-score spread than {m} (paper Figure 3)**: {v}: policy-score std over "
                    f"the second half of training {dm:.3f} (n={len(d)}) vs {pm:.3f} (n={len(p)}), margin {margin:.3f}.")
   if not out:
