@@ -2,9 +2,8 @@
 
 XLA releases the GIL while it compiles, so programs that do not depend on each other can compile
 in parallel threads, and a program compiled in a background thread is ready when the caller gets
-to it. That pays where cores would otherwise idle (host cores while an accelerator trains); on 2
-CPU cores XLA's compiler and the running programs already keep both busy, and it measured no
-faster there (`bin/benchmark gail_compile`, README).
+to it. That pays where cores would otherwise idle (host cores while an accelerator trains), not where
+the compiler and the running programs already keep every core busy (`docs/performance.md`).
 
 `jax.jit(f).trace(*args).lower().compile()` fills the jit's in-memory caches (and the persistent
 compilation cache when one is set), so a later call `f(*concrete)` whose arguments have the same

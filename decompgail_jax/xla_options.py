@@ -1,13 +1,12 @@
 """XLA compiler options for the project's jitted programs: `compiler_options(fast, cpu_level)`.
 
 FAST_COMPILE (`fast=True`): backend optimisation level 0 and no expensive LLVM passes, for smoke
-runs and tests; on CPU faster compiles for much slower programs (level 0 alone, for the quick
-demo's BC step: 0.68x the compile time, 2.87x the step time).
+runs and tests: on CPU faster compiles of much slower programs.
 
 ROLLOUT_CPU_LEVEL = 2 (LLVM -O2 instead of XLA's default -O3) for the programs that are mostly the
 closed-loop rollout (the rollout itself, GAIL's collect stage, the demo's scoring): on CPU they
-compiled 12-26% faster at the same run time (0.91-1.04x). Training steps keep XLA's default: the BC
-step compiled 25% faster at level 2 but ran 29% slower. All from `bin/benchmark xla_level`.
+compile faster at the same run time, while training steps run slower at level 2 and keep XLA's
+default (`bin/benchmark xla_level`; the figures are in `docs/performance.md`).
 Other backends, and a process whose XLA_FLAGS names a level itself (bin/test does), get XLA's defaults.
 """
 from __future__ import annotations
