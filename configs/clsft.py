@@ -2,7 +2,7 @@
 chain is the policy's own rollout (`train.closed_loop_k`: each decision the top-32 token nearest the
 log; the targets lead back to the log; no label smoothing, lr 5e-5 decaying to 5 %):
 
-  bin/train_bc --config configs/clsft.py:data/cache --workdir runs/clsft
+  bin/train_clsft --config configs/clsft.py:data/cache --init bc_nano_synthetic --workdir runs/clsft
   bin/eval_policy --checkpoint runs/clsft --cache data/cache/validation --num-scenes 32 --top-k 5 --out runs/clsft/eval
 
 ROOT (default data/cache, bin/demo's and bin/study's caches) holds `training/` and `validation/`;

@@ -5,6 +5,7 @@ pose, the token nearest the log's next box); with k = 1 it is greedy; in between
 among the k most likely and the nearest of them to the log (the most likely where the log ends)."""
 import dataclasses
 import os
+import subprocess
 
 import jax
 import jax.numpy as jnp
@@ -95,3 +96,21 @@ def test_closed_loop_sft_trains_on_its_own_rollouts(tmp_path):
   m = closed.last_metrics
   assert np.isfinite(m["loss"]) and m["loss"] != plain.last_metrics["loss"]
   # Same params, same keys: the training chain is the only difference, so the first losses differ too.
+
+
+def _clsft(*args):
+  env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+  env.update(JAX_PLATFORMS="cpu")
+  return subprocess.run([os.path.join(ROOT, "bin", "train_clsft"), *map(str, args)], cwd=ROOT, env=env,
+                        capture_output=True, text=True, timeout=300)
+
+
+def test_train_clsft_refuses_plain_bc_and_a_missing_start(tmp_path):
+  r = _clsft("--config", f"configs/bc_nano.py:{tmp_path}", "--workdir", tmp_path / "w")
+  assert r.returncode == 2 and r.stderr.strip().splitlines()[-1] == (
+      f"train_clsft: error: configs/bc_nano.py:{tmp_path}: train.closed_loop_k=0: closed-loop SFT needs k >= 1 "
+      "(configs/clsft.py sets 32; plain BC is bin/train_bc)")
+  r = _clsft("--config", f"configs/bc_nano.py:{tmp_path}", "--workdir", tmp_path / "w", "train.closed_loop_k=4")
+  assert r.returncode == 2 and r.stderr.strip().splitlines()[-1] == (
+      f"train_clsft: error: {tmp_path / 'w'}: no checkpoint to resume and no policy to start from; pass --init BC_WORKDIR")
+  assert not (tmp_path / "w").exists()

@@ -29,13 +29,18 @@ def main(argv: Sequence[str] | None) -> int:
   from decompgail_jax.train import mesh as mesh_lib
   mesh_lib.maybe_initialize_distributed()
   from decompgail_jax.configlib import load_config
+
+  return train(load_config(args.config, args.overrides), args.workdir, args.allow_config_change, "train_bc")
+
+
+def train(config, workdir: str, allow_config_change: bool, prog: str) -> int:
+  """Runs `bc.train_and_evaluate` and prints its one-line summary; the exit status (128 + signal if stopped)."""
   from decompgail_jax.train import bc
 
-  config = load_config(args.config, args.overrides)
-  result = bc.train_and_evaluate(config, args.workdir, allow_config_change=args.allow_config_change)
+  result = bc.train_and_evaluate(config, workdir, allow_config_change=allow_config_change)
   m = result.last_metrics
   summary = " ".join(f"{k}={m[k]:.4g}" for k in ("loss", "accuracy", "val_loss", "val_accuracy") if k in m)
-  print(f"train_bc: update {result.update}/{config.train.num_steps} {summary} best_step={result.best_step} "
+  print(f"{prog}: update {result.update}/{config.train.num_steps} {summary} best_step={result.best_step} "
         f"checkpoints={result.checkpoint_dir}", file=sys.stderr)
   return 0 if result.stopped_by is None else 128 + int(result.stopped_by)
 
