@@ -3,9 +3,11 @@
 The reference numbers are tests/fixtures/catk/catk_parity.npz, made by tools/catk_fixtures.py from
 CAT-K's own code (README.md beside it: how, and every difference by design). Here our pipeline runs
 on the same scenario (regenerated from its recorded arguments, byte-checked) and must give CAT-K's
-agent tensors, map pieces and token chains. Tolerances: 1e-4 relative for positions (float32 global
-coordinates ~8 km from the origin), 1e-4 rad for headings (compared wrapped: CAT-K keeps headings
-unwrapped), exact for validity, types and token indices.
+agent tensors, map pieces and token indices. Tolerances: 1e-4 relative for positions (float32 global
+coordinates ~5 km from the origin), 1e-4 rad for headings (compared wrapped: CAT-K keeps headings
+unwrapped), exact for validity and types; token indices match teacher-forced (from CAT-K's start
+pose) except float32 ties. Looser bounds, each with its reason where it is defined, cover CAT-K's
+float32 map headings and the free-running token chains.
 
 Token indices under CAT-K's own vocabulary need its token file, which is not in this repository:
 `test_tokens_under_catk_vocab` runs only with CATK_ROOT pointing at a CAT-K checkout.
@@ -34,10 +36,10 @@ HEAD_ATOL = 1e-4
 # CAT-K resamples map polylines and takes each piece's heading in float32 at global coordinates: an
 # ulp of 0.5 mm over a 0.5 m segment is up to 1e-3 rad (ours is float64, then cast).
 MAP_HEAD_ATOL = 1e-3
-# Free-running token chains: within the vocabulary's resolution (see _assert_tokens_match).
-CHAIN_POS_ATOL = 0.1
 # Teacher-forced matching: a different token is only allowed where CAT-K's float32 could not tell (metres).
 TIE_ATOL = 1e-3
+# Free-running token chains: within the vocabulary's resolution (see _assert_tokens_match).
+CHAIN_POS_ATOL = 0.1
 CHAIN_HEAD_ATOL = 0.05
 
 
