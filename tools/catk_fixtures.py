@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import copy
 import hashlib
+import importlib.util
 import json
 import pickle
 import subprocess
@@ -122,12 +123,46 @@ LOGIT_COLUMNS = np.arange(0, 2048, 32)  # 64 of the 2048 logits per (agent, step
 MAP_ROWS_EVERY = 8  # every 8th map piece's encoder feature
 
 
+def _brute_force_torch_cluster():
+  """A stand-in `torch_cluster` module (radius, radius_graph with its output layout) for an oracle venv
+  where the compiled package is missing (its source build takes over an hour on 2 shared cores).
+  It raises where a neighbour cap would bind, so its edge sets are torch_cluster's; only the edge order,
+  and so the float summation order, can differ."""
+  import types
+  import torch
+
+  def radius(x, y, r, batch_x=None, batch_y=None, max_num_neighbors=32, num_workers=1, batch_size=None):
+    bx = torch.zeros(x.shape[0], dtype=torch.long) if batch_x is None else batch_x
+    by = torch.zeros(y.shape[0], dtype=torch.long) if batch_y is None else batch_y
+    ok = (((y[:, None].double() - x[None].double()) ** 2).sum(-1) <= float(r) ** 2) & (by[:, None] == bx[None])
+    if ok.numel() and int(ok.sum(1).max()) > max_num_neighbors:
+      raise RuntimeError(f"{int(ok.sum(1).max())} neighbours exceed max_num_neighbors={max_num_neighbors}")
+    iy, ix = torch.nonzero(ok, as_tuple=True)
+    return torch.stack([iy, ix], 0)  # row 0 indexes y (the queries), row 1 x
+
+  def radius_graph(x, r, batch=None, loop=False, max_num_neighbors=32, flow="source_to_target", num_workers=1,
+                   batch_size=None):
+    e = radius(x, x, r, batch, batch, max_num_neighbors if loop else max_num_neighbors + 1)
+    row, col = (e[1], e[0]) if flow == "source_to_target" else (e[0], e[1])
+    keep = torch.ones_like(row, dtype=torch.bool) if loop else row != col
+    return torch.stack([row[keep], col[keep]], 0)
+
+  mod = types.ModuleType("torch_cluster")
+  mod.radius, mod.radius_graph = radius, radius_graph
+  return mod
+
+
 def model_arrays(catk: Path, raw: dict, agent_token_file: str) -> dict:
   """CAT-K SMART-nano with `random_state_dict` weights on the scene: map-encoder features and
   teacher-forced logits (eval mode: no dropout, no history drop). OTHER tracks (CAT-K type 3, which
   its 3-row type embedding cannot index) enter as vehicles, as ours do."""
   import torch
   from omegaconf import OmegaConf
+  if importlib.util.find_spec("torch_cluster") is not None:
+    cluster = metadata.version("torch_cluster")
+  else:
+    sys.modules["torch_cluster"] = _brute_force_torch_cluster()
+    cluster = "brute-force stand-in (tools/catk_fixtures.py)"
   from src.smart.modules.smart_decoder import SMARTDecoder
 
   base = OmegaConf.load(catk / "configs" / "model" / "smart.yaml").model_config.decoder
@@ -152,6 +187,7 @@ def model_arrays(catk: Path, raw: dict, agent_token_file: str) -> dict:
   if near.max() > 100:  # torch_cluster's max_num_neighbors=100 would then pick an arbitrary subset
     print(f"warning: a map piece has {near.max()} neighbours within {cfg['pl2pl_radius']} m (cap 100)")
   return {"model_config": np.str_(json.dumps(cfg, sort_keys=True)), "model_seed": np.int64(MODEL_SEED),
+          "model_torch_cluster": np.str_(cluster),
           "model_param_names": np.array(sorted(shapes)),
           "model_param_shapes": np.str_(json.dumps({k: list(v) for k, v in shapes.items()}, sort_keys=True)),
           "model_map_rows": rows, "model_map_max_neighbours": np.int64(near.max()), "model_map_feature": _np(map_feature["pt_token"])[rows],
@@ -191,7 +227,7 @@ def main(argv=None) -> int:
   p.add_argument("--catk", required=True, type=Path, help="a CAT-K checkout (the folder holding src/)")
   p.add_argument("--out", required=True, type=Path, help="output folder (tests/fixtures/catk)")
   p.add_argument("--catk-commit", default=None, help="CAT-K commit, when --catk is not a git checkout")
-  p.add_argument("--no-model", action="store_true", help="skip the SMART-nano outputs (they need torch_cluster)")
+  p.add_argument("--no-model", action="store_true", help="skip the SMART-nano outputs")
   args = p.parse_args(argv)
   catk = args.catk.resolve()
   sys.path[:0] = [str(REPO), str(catk)]
