@@ -29,20 +29,43 @@ print("RESULT " + json.dumps(bench(sys.argv[1], int(sys.argv[2]))), flush=True)
 def dummy_batch(config, mesh):
   """`config.gail.global_batch` dummy scenes at `config.data`'s sizes, as the loop's sharded `Batch`."""
   import numpy as np
-  from decompgail_jax.data.loader import Batch, stack_scenes
   from decompgail_jax.data.scene import dummy_scene
-  from decompgail_jax.train import mesh as mesh_lib
   d = config.data
   rng = np.random.default_rng(0)
-  scenes = [dummy_scene(rng, d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points, d.max_signal_lanes)
-            for _ in range(int(config.gail.global_batch))]
+  return scene_batch([dummy_scene(rng, d.max_agents, d.max_map_tokens, d.max_edge_points, d.max_lane_points,
+                                  d.max_signal_lanes) for _ in range(int(config.gail.global_batch))], mesh)
+
+
+def scene_batch(scenes: list, mesh):
+  """Host scenes as the loop's sharded `Batch` (every scene real)."""
+  import numpy as np
+  from decompgail_jax.data.loader import Batch, stack_scenes
+  from decompgail_jax.train import mesh as mesh_lib
   return mesh_lib.shard_batch(Batch(scene=stack_scenes(scenes), mask=np.ones(len(scenes), bool)), mesh)
+
+
+def time_iteration(compiled: dict, abstract, batch, table) -> dict:
+  """{"collect_s", "disc_s", "policy_s"} of one iteration of the compiled stages, after a warm-up one
+  (each from a fresh zero state on `abstract`'s shardings: the stages donate theirs)."""
+  import jax
+  import jax.numpy as jnp
+  out = {}
+  for _ in range(2):  # warm-up, then the timed iteration
+    st = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype, device=s.sharding), abstract)
+    t0 = time.perf_counter()
+    data = jax.block_until_ready(compiled["collect"](st.policy_params, batch, table, jax.random.key(0), st.step))
+    t1 = time.perf_counter()
+    _, _, adv, ret, _ = jax.block_until_ready(
+        compiled["disc"](st.disc_params, st.disc_opt_state, data, jax.random.key(0), st.step))
+    t2 = time.perf_counter()
+    jax.block_until_ready(compiled["policy"](st.policy_params, st.policy_opt_state, data, adv, ret, st.step))
+    t3 = time.perf_counter()
+    out.update(collect_s=t1 - t0, disc_s=t2 - t1, policy_s=t3 - t2)
+  return out
 
 
 def bench(method: str, points: int) -> dict:
   """{"<stage>_compile_s", "<stage>_s"} of the full demo's fine-tune of `method` (in this process)."""
-  import jax
-  import jax.numpy as jnp
   from decompgail_jax.configlib import load_config
   from decompgail_jax.demo import pipeline as pl
   from decompgail_jax.train import gail, mesh as mesh_lib
@@ -56,18 +79,7 @@ def bench(method: str, points: int) -> dict:
     t0 = time.perf_counter()
     compiled[name] = low.compile()
     out[f"{name}_compile_s"] = time.perf_counter() - t0
-  batch = dummy_batch(config, mesh)
-  for _ in range(2):  # warm-up, then the timed iteration (fresh zero state: the stages donate theirs)
-    st = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype, device=s.sharding), abstract)
-    t0 = time.perf_counter()
-    data = jax.block_until_ready(compiled["collect"](st.policy_params, batch, table, jax.random.key(0), st.step))
-    t1 = time.perf_counter()
-    _, _, adv, ret, _ = jax.block_until_ready(
-        compiled["disc"](st.disc_params, st.disc_opt_state, data, jax.random.key(0), st.step))
-    t2 = time.perf_counter()
-    jax.block_until_ready(compiled["policy"](st.policy_params, st.policy_opt_state, data, adv, ret, st.step))
-    t3 = time.perf_counter()
-    out.update(collect_s=t1 - t0, disc_s=t2 - t1, policy_s=t3 - t2)
+  out.update(time_iteration(compiled, abstract, dummy_batch(config, mesh), table))
   return out
 
 

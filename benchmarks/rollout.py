@@ -45,20 +45,38 @@ def _scenes(num_scenes: int, agents: int, map_tokens: int, seed: int = 0):
   return stack_scenes([dummy_scene(rng, agents, map_tokens) for _ in range(num_scenes)])
 
 
+def numpy_policy(mcfg, table, scene, seed: int = 0):
+  """(SmartPolicy, params) for one unbatched scene, drawn with numpy (`layers.numpy_init`): nothing
+  compiles, where `fixtures.init_policy` compiles the init at the scene's sizes."""
+  from decompgail_jax.models.layers import numpy_init
+  from decompgail_jax.models.policy import SmartPolicy, agent_inputs
+  from decompgail_jax.tokens import agent as agent_tok
+  from decompgail_jax.tokens import map as map_tok
+
+  model = SmartPolicy(mcfg)
+  inputs = lambda s: (map_tok.map_tokens(s), agent_inputs(agent_tok.tokenize_scene(s, table), table, s.agent_shape))
+  mt, ai = jax.eval_shape(inputs, scene)
+  return model, numpy_init(jax.eval_shape(model.init, jax.random.key(0), mt, ai)["params"], seed)
+
+
 def build(preset: str, agents: int, rollouts: int, num_scenes: int = 1, map_tokens: int = 2048, vocab: int = 2048,
-          rel_table_points: int | None = None):
-  """The jitted rollout program on dummy scenes, its arguments and (model, mesh): fn(*args) runs it."""
+          rel_table_points: int | None = None, *, scenes=None, devices=None, model_overrides=None):
+  """The jitted rollout program on dummy scenes, its arguments and (model, mesh): fn(*args) runs it.
+
+  scenes: stacked host scenes to roll out instead (agents, num_scenes and map_tokens then unused;
+  params drawn by `numpy_policy`); devices: the mesh's (default all); model_overrides: ModelConfig fields."""
   from decompgail_jax.sim import fixtures
   from decompgail_jax.sim.config import RolloutConfig
   from decompgail_jax.sim.rollout import make_rollout_fn, scene_keys
   from decompgail_jax.train.mesh import make_mesh
 
   table = fixtures.kinematic_table(vocab)
-  scenes = _scenes(num_scenes, agents, map_tokens)
-  model, params = fixtures.init_policy(fixtures.model_cfg(preset, vocab_size=vocab, **(
-      {} if rel_table_points is None else {"rel_table_points": rel_table_points})), table,
-                                       jax.tree.map(lambda a: a[0], scenes))
-  mesh = make_mesh() if num_scenes % jax.device_count() == 0 else None
+  init = fixtures.init_policy if scenes is None else numpy_policy
+  scenes = _scenes(num_scenes, agents, map_tokens) if scenes is None else scenes
+  over = dict(model_overrides or {}, **({} if rel_table_points is None else {"rel_table_points": rel_table_points}))
+  model, params = init(fixtures.model_cfg(preset, vocab_size=vocab, **over), table, jax.tree.map(lambda a: a[0], scenes))
+  devices = jax.devices() if devices is None else list(devices)
+  mesh = make_mesh(devices) if scenes.scenario_index.shape[0] % len(devices) == 0 else None
   fn = make_rollout_fn(model, RolloutConfig(num_rollouts=rollouts), mesh)
   keys = scene_keys(jax.random.key(0), scenes.scenario_index)
   args = (params, scenes, keys, table)

@@ -48,9 +48,14 @@ def _peak_bytes() -> tuple[int, str]:
 
 
 def build(preset: str, agents: int, map_tokens: int = 2048, batch: int = 1, vocab_size: int = 2048,
-          rel_table_points: int | None = None, dropout_prng: str | None = None):
-  """The jitted, donated BC step on dummy scenes and its (state, data): step(state, data) -> (state, metrics)."""
-  mesh = mesh_lib.make_mesh(jax.local_devices())
+          rel_table_points: int | None = None, dropout_prng: str | None = None, *, scenes=None, data=None,
+          devices=None, model_overrides=None):
+  """The jitted, donated BC step on dummy scenes and its (state, data): step(state, data) -> (state, metrics).
+
+  scenes: `batch` x devices host scenes to train on instead; data: `config.data` fields (the scene
+  sizes; default `agents`, `map_tokens` and small metric sizes); devices: the mesh's (default all
+  local ones); model_overrides: ModelConfig fields."""
+  mesh = mesh_lib.make_mesh(jax.local_devices() if devices is None else devices)
   cfg = ml_collections.ConfigDict()
   # The committed 2048-token vocabulary; other sizes are built from the config's synthetic snippets.
   cfg.tokens = synthetic_tokens_config() if vocab_size == 2048 else tokens_config()
@@ -59,14 +64,19 @@ def build(preset: str, agents: int, map_tokens: int = 2048, batch: int = 1, voca
   cfg.model.vocab_size = vocab_size
   if rel_table_points is not None:
     cfg.model.rel_table_points = rel_table_points
+  cfg.model.update(dict(model_overrides or {}))
   cfg.train = bc.default_train_config()
   cfg.train.global_batch = batch * mesh.size
   if dropout_prng is not None:
     cfg.train.dropout_prng = dropout_prng
   cfg.data = ml_collections.ConfigDict(dict(max_agents=agents, max_map_tokens=map_tokens, max_edge_points=16,
                                             max_lane_points=16, max_signal_lanes=2, num_steps=91))
-  rng = np.random.default_rng(0)
-  scenes = [dummy_scene(rng, max_agents=agents, max_map_tokens=map_tokens) for _ in range(cfg.train.global_batch)]
+  cfg.data.update(dict(data or {}))
+  if scenes is None:
+    rng = np.random.default_rng(0)
+    scenes = [dummy_scene(rng, max_agents=agents, max_map_tokens=map_tokens) for _ in range(cfg.train.global_batch)]
+  if len(scenes) != cfg.train.global_batch:
+    raise ValueError(f"train_step.build: {len(scenes)} scenes for a batch of {cfg.train.global_batch}")
   host = Batch(scene=stack_scenes(scenes), mask=np.ones(len(scenes), bool))
   task = smart_task.make_task(cfg, DataSpec(host_batch=cfg.train.global_batch))
   task = type(task)(**{**task.__dict__, "train_batches": lambda start: iter(())})

@@ -256,6 +256,15 @@ def edge_pair(src_hat, r_hat):
   return jnp.concatenate([src_hat, r_hat], -1)
 
 
+ATTENTION_FORMS = ("associative", "per_edge")  # `ModelConfig.attention`: the first is the default
+
+
+def check_attention(form) -> None:
+  """A one-line ValueError unless `form` is one of ATTENTION_FORMS."""
+  if form not in ATTENTION_FORMS:
+    raise ValueError(f"model.attention={form!r}: choose from {', '.join(ATTENTION_FORMS)}")
+
+
 class GraphAttention(nn.Module):
   """QCNet-style gated graph attention over fixed-size neighbour sets (smart_catk.md 6.1).
 
@@ -266,20 +275,37 @@ class GraphAttention(nn.Module):
   bipartite uses two.
 
   The math is the reference's: q = W_q LN(x_dst), k_j = W_k LN(x_j) + W_kr LN(r_j),
-  v_j = W_v LN(x_j) + W_vr LN(r_j), softmax over neighbours, gated update, FFN. It is evaluated
-  associatively: LN(.) = g * hat + b is linear in hat, so q . k_j = (g_s W_k^T q) . x_hat_j +
+  v_j = W_v LN(x_j) + W_vr LN(r_j), softmax over neighbours, gated update, FFN. By default it is
+  evaluated associatively: LN(.) = g * hat + b is linear in hat, so q . k_j = (g_s W_k^T q) . x_hat_j +
   (g_r W_kr^T q) . r_hat_j + (a term constant over j, which the softmax cancels), and
   sum_j a_j v_j = W_v (g_s sum_j a_j x_hat_j + b_s sum_j a_j) + (the same for r) + biases.
   Keys and values are never formed per edge: per layer each edge costs 4 x heads x H multiply-adds
   instead of 4 x H^2, and the standardized edge tensors are shared by all layers. Sources and edge
   embeddings are read as one [..., K, H + R] tensor: two per-edge contractions of width H + R run
   faster on XLA's CPU than four of width H (they are thin: `heads` columns).
+
+  attention: "associative" (the above) or "per_edge": keys and values formed per edge, as one
+  [..., K, H + R] x [H + R, 2 x heads x d] product (the wide matmuls an accelerator's matrix units
+  run well). Same parameters, same results up to float rounding. None takes `cfg.attention` of the
+  nearest enclosing module that has a `cfg` (the policy's `ModelConfig`; "associative" when that
+  config has no such field), so one config field switches every layer of a model.
   """
   hidden: int
   num_heads: int
   head_dim: int
   dropout: float = 0.1
   bipartite: bool = False
+  attention: str | None = None
+
+  def _form(self) -> str:
+    form = self.attention
+    if form is None:
+      p = self.parent
+      while isinstance(p, nn.Module) and not hasattr(p, "cfg"):
+        p = p.parent
+      form = getattr(getattr(p, "cfg", None), "attention", ATTENTION_FORMS[0])
+    check_attention(form)
+    return form
 
   @nn.compact
   def __call__(self, x_dst, src_hat, r_hat, mask, deterministic: bool = True):
@@ -295,20 +321,28 @@ class GraphAttention(nn.Module):
     w_v, b_v = _DenseParams(nd, name="v")(H)
     w_kr, _ = _DenseParams(nd, use_bias=False, name="k_r")(R)
     w_vr, b_vr = _DenseParams(nd, name="v_r")(R)
-    # the source and edge LayerNorm scales folded into the stacked key / value weights [H + R, nh, d]
-    g = jnp.concatenate([g_s, g_r])[:, None, None]
-    w_kc = jnp.concatenate([w_k, w_kr]).reshape(H + R, nh, d) * g
-    w_vc = jnp.concatenate([w_v, w_vr]).reshape(H + R, nh, d) * g
-    b_c = (b_s @ w_v + b_r @ w_vr + b_v + b_vr).reshape(nh, d)  # what a unit of attention mass adds
     xd = standardize(x_dst) * g_d + b_d
     q = dense(nd, name="q")(xd).reshape(xd.shape[:-1] + (nh, d)) / math.sqrt(d)
-    qk = jnp.einsum("...hd,ihd->...hi", q, w_kc)  # [..., nh, H + R]
-    scores = jnp.einsum("...ki,...hi->...kh", e, qk)
-    alpha = masked_softmax(scores, mask[..., None], axis=-2)
-    alpha = nn.Dropout(self.dropout)(alpha, deterministic=deterministic)
-    tot = alpha.sum(-2)[..., None]  # [..., nh, 1]: 1, or 0 for a target without neighbours
-    rho = jnp.einsum("...kh,...ki->...hi", alpha, e)  # [..., nh, H + R]
-    agg = jnp.einsum("...hi,ihd->...hd", rho, w_vc) + tot * b_c
+    drop = lambda a: nn.Dropout(self.dropout)(a, deterministic=deterministic)
+    if self._form() == "per_edge":
+      ln = e * jnp.concatenate([g_s, g_r]) + jnp.concatenate([b_s, b_r])  # the pre-LN of every edge's inputs
+      kv = ln @ jnp.concatenate([jnp.concatenate([w_k, w_kr]), jnp.concatenate([w_v, w_vr])], 1)  # [..., K, 2 nd]
+      k = kv[..., :nd].reshape(kv.shape[:-1] + (nh, d))
+      v = (kv[..., nd:] + b_v + b_vr).reshape(kv.shape[:-1] + (nh, d))
+      alpha = drop(masked_softmax(jnp.einsum("...hd,...khd->...kh", q, k), mask[..., None], axis=-2))
+      agg = jnp.einsum("...kh,...khd->...hd", alpha, v)
+    else:
+      # the source and edge LayerNorm scales folded into the stacked key / value weights [H + R, nh, d]
+      g = jnp.concatenate([g_s, g_r])[:, None, None]
+      w_kc = jnp.concatenate([w_k, w_kr]).reshape(H + R, nh, d) * g
+      w_vc = jnp.concatenate([w_v, w_vr]).reshape(H + R, nh, d) * g
+      b_c = (b_s @ w_v + b_r @ w_vr + b_v + b_vr).reshape(nh, d)  # what a unit of attention mass adds
+      qk = jnp.einsum("...hd,ihd->...hi", q, w_kc)  # [..., nh, H + R]
+      scores = jnp.einsum("...ki,...hi->...kh", e, qk)
+      alpha = drop(masked_softmax(scores, mask[..., None], axis=-2))
+      tot = alpha.sum(-2)[..., None]  # [..., nh, 1]: 1, or 0 for a target without neighbours
+      rho = jnp.einsum("...kh,...ki->...hi", alpha, e)  # [..., nh, H + R]
+      agg = jnp.einsum("...hi,ihd->...hd", rho, w_vc) + tot * b_c
     agg = agg.reshape(xd.shape[:-1] + (nd,))
     gate = nn.sigmoid(dense(nd, name="gate")(jnp.concatenate([agg, xd], -1)))
     upd = agg + gate * (dense(nd, name="self")(xd) - agg)

@@ -10,7 +10,7 @@ import dataclasses
 
 import ml_collections
 
-from decompgail_jax.models.layers import rel_pose_table
+from decompgail_jax.models.layers import check_attention, rel_pose_table
 
 PRESETS = {
     # name: (hidden, heads, head_dim, map layers, agent blocks, pl2pl, pl2a, a2a radius (m), window tokens,
@@ -46,6 +46,8 @@ class ModelConfig:
     then read by cubic Hermite interpolation (`layers.hermite_lookup`); 0 evaluates them exactly
     per edge. Same parameters either way. Distances beyond the graph's radius are clamped (those
     edges are masked anyway); temporal distances beyond temporal_max_dist metres are clamped.
+  attention: how `layers.GraphAttention` is evaluated, "associative" (fastest on CPU) or "per_edge"
+    (per-edge keys and values: wide matmuls for an accelerator); same parameters and results.
   """
   name: str = "tiny"
   hidden_dim: int = 128
@@ -73,6 +75,10 @@ class ModelConfig:
   mlp_embed_width: int = 128
   rel_table_points: int = 1024
   temporal_max_dist: float = 150.0
+  attention: str = "associative"
+
+  def __post_init__(self):
+    check_attention(self.attention)
 
   def rel_table(self, max_dist: float, steps: int = 0) -> tuple:
     """`layers.rel_pose_table` at this model's `rel_table_points`."""
