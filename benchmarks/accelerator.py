@@ -393,6 +393,8 @@ def main(argv=None) -> int:
     return 2
   # Before JAX starts its backend: the GPU allocator may take most of the memory (JAX's default is 75 %).
   os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.9")
+  if a.smoke:  # the smoke run checks the code path: XLA's fast compile settings (xla_options.FAST_COMPILE), as bin/test
+    os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
   os.makedirs(a.out, exist_ok=True)
   import jax
 

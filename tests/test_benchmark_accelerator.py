@@ -34,8 +34,10 @@ def test_womd_scene_sizes_and_fill():
     Fill(edge_points=0)
 
 
+@pytest.mark.slow  # compiles 8 programs (the three GAIL stages and two BC steps among them): minutes on 2 busy cores
 def test_smoke_run_writes_every_section(tmp_path, capsys):
-  assert accelerator.main(["--smoke", "--out", str(tmp_path)]) == 0
+  # a generous budget: on a loaded machine the smoke sizes must still run every section uncut
+  assert accelerator.main(["--smoke", "--out", str(tmp_path), "--budget-s", "3600"]) == 0
   lines = capsys.readouterr().out.strip().splitlines()
   assert lines[-1].startswith("summary=")
   summary = json.loads(lines[-1][len("summary="):])
