@@ -136,7 +136,8 @@ class DecoderBlock(nn.Module):
   def __call__(self, x, cached, edges: BlockEdges, deterministic: bool):
     c = self.cfg
     H = c.hidden_dim
-    att = lambda bip, n: GraphAttention(H, c.num_heads, c.head_dim, c.dropout, bipartite=bip, name=n)
+    att = lambda bip, n: GraphAttention(H, c.num_heads, c.head_dim, c.dropout, bipartite=bip, attention=c.attention,
+                                        name=n)
     t_src = standardize(cached) if edges.t_nbr is None else gather_standardized(x.reshape(-1, H), edges.t_nbr)
     x_in = x
     temp = att(False, "temporal_attn")(x, t_src, edges.r_t, edges.t_mask, deterministic)

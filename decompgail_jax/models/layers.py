@@ -286,26 +286,15 @@ class GraphAttention(nn.Module):
 
   attention: "associative" (the above) or "per_edge": keys and values formed per edge, as one
   [..., K, H + R] x [H + R, 2 x heads x d] product (the wide matmuls an accelerator's matrix units
-  run well). Same parameters, same results up to float rounding. None takes `cfg.attention` of the
-  nearest enclosing module that has a `cfg` (the policy's `ModelConfig`; "associative" when that
-  config has no such field), so one config field switches every layer of a model.
+  run well). Same parameters, same results up to float rounding (`ModelConfig.attention` sets it
+  for every layer of the policy).
   """
   hidden: int
   num_heads: int
   head_dim: int
   dropout: float = 0.1
   bipartite: bool = False
-  attention: str | None = None
-
-  def _form(self) -> str:
-    form = self.attention
-    if form is None:
-      p = self.parent
-      while isinstance(p, nn.Module) and not hasattr(p, "cfg"):
-        p = p.parent
-      form = getattr(getattr(p, "cfg", None), "attention", ATTENTION_FORMS[0])
-    check_attention(form)
-    return form
+  attention: str = ATTENTION_FORMS[0]
 
   @nn.compact
   def __call__(self, x_dst, src_hat, r_hat, mask, deterministic: bool = True):
@@ -324,7 +313,8 @@ class GraphAttention(nn.Module):
     xd = standardize(x_dst) * g_d + b_d
     q = dense(nd, name="q")(xd).reshape(xd.shape[:-1] + (nh, d)) / math.sqrt(d)
     drop = lambda a: nn.Dropout(self.dropout)(a, deterministic=deterministic)
-    if self._form() == "per_edge":
+    check_attention(self.attention)
+    if self.attention == "per_edge":
       ln = e * jnp.concatenate([g_s, g_r]) + jnp.concatenate([b_s, b_r])  # the pre-LN of every edge's inputs
       kv = ln @ jnp.concatenate([jnp.concatenate([w_k, w_kr]), jnp.concatenate([w_v, w_vr])], 1)  # [..., K, 2 nd]
       k = kv[..., :nd].reshape(kv.shape[:-1] + (nh, d))

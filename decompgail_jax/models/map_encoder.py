@@ -41,6 +41,7 @@ class MapEncoder(nn.Module):
     rel = rel_pose(tokens.pos[nbr], tokens.theta[nbr], tokens.pos[:, None], tokens.theta[:, None])
     r = standardize(FourierEmbedding(H, 3, c.num_freq_bands, c.rel_table(c.pl2pl_radius), name="r_map_map")(rel))
     for l in range(c.num_map_layers):
-      x = GraphAttention(H, c.num_heads, c.head_dim, c.dropout, bipartite=False, name=f"map_attn_{l}")(
+      x = GraphAttention(H, c.num_heads, c.head_dim, c.dropout, bipartite=False, attention=c.attention,
+                         name=f"map_attn_{l}")(
           x, gather_standardized(x, nbr), r, mask, deterministic)
     return MapFeatures(feat=x, pos=tokens.pos, theta=tokens.theta, mask=tokens.mask)
