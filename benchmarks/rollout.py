@@ -48,7 +48,7 @@ def _scenes(num_scenes: int, agents: int, map_tokens: int, seed: int = 0):
 def build(preset: str, agents: int, rollouts: int, num_scenes: int = 1, map_tokens: int = 2048, vocab: int = 2048,
           rel_table_points: int | None = None):
   """The jitted rollout program on dummy scenes, its arguments and (model, mesh): fn(*args) runs it."""
-  from decompgail_jax.sim import fixtures
+  from decompgail_jax.models import testing as fixtures
   from decompgail_jax.sim.config import RolloutConfig
   from decompgail_jax.sim.rollout import make_rollout_fn, scene_keys
   from decompgail_jax.train.mesh import make_mesh

@@ -5,7 +5,7 @@ and calls at once (threads), the evidence for configs/demo.py's rollout_batch an
                                 [--agents 32] [--map-tokens 512] [--rollouts 32]
 
 For each batch size: one compiled rollout program (`make_rollout_fn`, as `demo.pipeline.policy_rollouts`
-builds it) over `--scenes` dummy scenes, run through `sim.batches.map_batches` at each thread count
+builds it) over `--scenes` dummy scenes, run through `sim.driver.rollout_scenes` at each thread count
 after a warm-up. The defaults are the demo's sizes (nano, 32 agents, 512 map tokens, 32 rollouts).
 The last lines give each setting's time against the first batch size on the first thread count,
 measured in the same run.
@@ -21,11 +21,10 @@ import jax
 
 def main(argv=None) -> int:
   from benchmarks.rollout import _scenes
-  from decompgail_jax.data.loader import stack_scenes
-  from decompgail_jax.sim import fixtures
-  from decompgail_jax.sim.batches import map_batches
+  from decompgail_jax.models import testing as fixtures
   from decompgail_jax.sim.config import RolloutConfig
-  from decompgail_jax.sim.rollout import make_rollout_fn, scene_keys
+  from decompgail_jax.sim.driver import rollout_scenes
+  from decompgail_jax.sim.rollout import make_rollout_fn
 
   p = argparse.ArgumentParser(prog="benchmark rollout_threads", description=__doc__.splitlines()[0])
   p.add_argument("--batches", default="1,2,4", help="scenes per call, comma list; the first is the reference")
@@ -47,19 +46,19 @@ def main(argv=None) -> int:
   fn = make_rollout_fn(model, RolloutConfig(num_rollouts=a.rollouts))
   key = jax.random.key(0)
 
-  def run(chunk):
-    sb = stack_scenes(chunk)
-    out = jax.block_until_ready(fn(params, sb, scene_keys(key, sb.scenario_index), table))
-    return [out] * len(chunk)
+  items = [(s, None) for s in scenes]
+
+  def run(n, b, t):
+    return list(rollout_scenes(fn, params, table, items[:n], b, key, threads=t))
 
   per_scene = {}
   for b in batches:
     t0 = time.perf_counter()
-    run(scenes[:b])  # compile + warm-up
+    run(b, b, 1)  # compile + warm-up
     print(f"batch={b}: compile + first call {time.perf_counter() - t0:.1f} s", flush=True)
     for t in threads:
       t0 = time.perf_counter()
-      map_batches(run, scenes, b, t)
+      run(len(items), b, t)
       per_scene[b, t] = (time.perf_counter() - t0) / a.scenes
       print(f"batch={b} threads={t}: {per_scene[b, t]:.2f} s per scene", flush=True)
   ref = per_scene[batches[0], threads[0]]

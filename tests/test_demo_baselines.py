@@ -5,7 +5,7 @@ import pytest
 
 from decompgail_jax.data.scene import CURRENT_INDEX, Scene, dummy_scene
 from decompgail_jax.demo import pipeline
-from decompgail_jax.sim import fixtures
+from decompgail_jax.models import testing as fixtures
 
 OFFSET = np.array([2500.0, 800.0])
 ENDS = {0: 47, 2: 78}  # first invalid step of the tracks that end

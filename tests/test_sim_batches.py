@@ -10,7 +10,7 @@ import pytest
 
 from decompgail_jax.data.scene import dummy_scene
 from decompgail_jax.demo import pipeline as pl
-from decompgail_jax.sim import fixtures
+from decompgail_jax.models import testing as fixtures
 from decompgail_jax.sim.batches import map_batches
 
 

@@ -16,8 +16,9 @@ import pytest
 
 from decompgail_jax.data.loader import data_mesh, stack_scenes
 from decompgail_jax.data.scene import CURRENT_INDEX, Scene, dummy_scene
+from decompgail_jax.models import testing as fixtures
 from decompgail_jax.models.policy import AgentInputs, SmartPolicy, agent_inputs
-from decompgail_jax.sim import fixtures, sampling
+from decompgail_jax.sim import sampling
 from decompgail_jax.sim.config import RolloutConfig
 from decompgail_jax.sim.output import rollout_arrays
 from decompgail_jax.sim.rollout import make_rollout_fn, scene_keys

@@ -8,7 +8,7 @@
 Reads the TFRecords, preprocesses every scenario on the fly (`scene_from_scenario` with the
 config's `data` settings), rolls every sim agent (each track valid at the current step) out with
 the policy (`decompgail_jax.sim.rollout`, one jitted call per batch, scenes sharded over all
-devices), and writes OUTPUT: `.npz` (x, y, z, heading [S, R, A, 80], object_id [S, A],
+devices, batches driven by `sim.driver.rollout_scenes`), and writes OUTPUT: `.npz` (x, y, z, heading [S, R, A, 80], object_id [S, A],
 scenario_id [S]) or, for `.binproto` / `.tar.gz`, a WOSAC submission (needs 32 rollouts; metadata
 from --metadata, the parameter count from the params). Scene s uses the key fold_in(key(seed),
 s), s its position in the input order, so the output does not depend on --batch-size or --threads.
@@ -20,12 +20,9 @@ two take 0.7-0.9 of the time, the gain largest for small scenes, `bin/benchmark 
 """
 from __future__ import annotations
 
-import collections
-import concurrent.futures
 import os
 import sys
 
-import numpy as np
 from tqdm import tqdm
 
 from decompgail_jax.cli.common import make_parser, run
@@ -64,16 +61,14 @@ def _parse(argv):
 
 def _load_policy(args):
   """(config, model, params, vocab table, vocab) from --checkpoint or --config --random-init."""
-  import jax
   import jax.numpy as jnp
   import ml_collections
 
   from decompgail_jax.configlib import load_config
   from decompgail_jax.data import scene as scene_lib
-  from decompgail_jax.models.policy import SmartPolicy, agent_inputs
+  from decompgail_jax.models.policy import SmartPolicy, init_params
   from decompgail_jax.models.presets import ModelConfig
   from decompgail_jax.tokens import agent as agent_tok
-  from decompgail_jax.tokens import map as map_tok
   from decompgail_jax.train import checkpointing
   from decompgail_jax.train.smart_task import load_vocabulary
 
@@ -100,16 +95,10 @@ def _load_policy(args):
   if args.checkpoint:
     params = checkpointing.restore_params(args.checkpoint, _step(args.step), vocab_hash=vocab.content_hash)
   else:
-    d = config.data
-    shapes = scene_lib.scene_shapes(8, 16, 4, 4, 2, int(d.num_steps))
+    # A small zero scene: the parameters depend only on the key, and the init compiles quicker.
+    shapes = scene_lib.scene_shapes(8, 16, 4, 4, 2, int(config.data.num_steps))
     scene = scene_lib.Scene.from_dict({k: jnp.zeros(s, dt) for k, (s, dt) in shapes.items()})
-
-    @jax.jit
-    def init(key, scene, table):  # jitted: an eager Flax init dispatches every op separately
-      tok = agent_tok.tokenize_scene(scene, table)
-      return model.init({"params": key}, map_tok.map_tokens(scene), agent_inputs(tok, table, scene.agent_shape))["params"]
-
-    params = init(jax.random.key(args.seed), scene, table)
+    params = init_params(model, table, args.seed, scene)
   return config, model, params, table
 
 
@@ -149,13 +138,6 @@ def _buckets(text: str, max_agents: int) -> list[int]:
   return [x for x in b if x < max_agents] + [max_agents]
 
 
-def _cut_agents(scenes, n: int):
-  """A stacked numpy Scene with its agent axis (axis 1 of every agent_* field) cut to n slots."""
-  d = scenes.to_dict()
-  d = {k: (v[:, :n] if k.startswith("agent_") else v) for k, v in d.items()}
-  return type(scenes).from_dict(d)
-
-
 def _metadata(args, params):
   from decompgail_jax import submission
   from decompgail_jax.configlib import load_config
@@ -189,11 +171,12 @@ def main(argv) -> int:
   import jax
 
   from decompgail_jax import submission
-  from decompgail_jax.data.loader import data_mesh, empty_scene_like, stack_scenes
+  from decompgail_jax.data.loader import data_mesh
   from decompgail_jax.data.preprocess import count_records, scene_from_scenario
   from decompgail_jax.data.scenario import read_scenarios
-  from decompgail_jax.sim.output import concat_arrays, rollout_arrays
-  from decompgail_jax.sim.rollout import make_rollout_fn, scene_keys
+  from decompgail_jax.sim.driver import rollout_scenes
+  from decompgail_jax.sim.output import concat_arrays, scene_arrays
+  from decompgail_jax.sim.rollout import make_rollout_fn
 
   files = scenario_files(args.scenarios)
   config, model, params, table = _load_policy(args)
@@ -205,64 +188,26 @@ def main(argv) -> int:
   mesh = data_mesh()
   run_fn = make_rollout_fn(model, rcfg, mesh, rollout_compiler_options(args.fast_compile))
   buckets = _buckets(args.agent_buckets, int(config.data.max_agents))
-  base_key = jax.random.key(args.seed)
   params = jax.device_put(params, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
-
   threads = args.threads or (2 if jax.default_backend() == "cpu" else 1)
+  sim_ids = {}
+
+  def scenes():
+    index = 0
+    for path in files:
+      for rec, sc in read_scenarios(path):
+        if sc.scenario_id in sim_ids:
+          raise UserError(f"{path} record {rec}: scenario {sc.scenario_id} appears twice in the scenario files")
+        scene = scene_from_scenario(sc, config.data, index)
+        sim_ids[sc.scenario_id] = submission.sim_agent_ids_of(sc)
+        yield scene, sc.scenario_id
+        index += 1
+
   total = sum(count_records(f) for f in files)
   bar = tqdm(total=total, desc="rollout", unit="scenario", disable=args.no_progress, file=sys.stderr)
-  parts, sim_ids, pending = [], {}, []
-  inflight = collections.deque()  # futures of submitted batches, oldest first: parts stay in input order
-
-  compiled_buckets = set()
-
-  def run_batch(chunk, bucket):
-    scenes = [s for s, _ in chunk]
-    ids = [i for _, i in chunk]
-    n_real = len(scenes)
-    scenes += [empty_scene_like(scenes[0])] * (batch - n_real)
-    stacked = _cut_agents(stack_scenes(scenes), bucket)
-    keys = scene_keys(base_key, stacked.scenario_index)
-    out = run_fn(params, stacked, keys, table)
-    keep = np.arange(batch) < n_real
-    return rollout_arrays(jax.device_get(out), stacked, ids + [""] * (batch - n_real), keep), n_real
-
-  def collect(limit):
-    while len(inflight) > limit:
-      part, n_real = inflight.popleft().result()
-      parts.append(part)
-      bar.update(n_real)
-
-  def flush(pool):
-    if pending:
-      need = max(int(np.sum(s.agent_mask)) for s, _ in pending)
-      bucket = next(b for b in buckets if b >= need)
-      collect(threads - 1)  # at most `threads` batches in flight, the next one read meanwhile
-      inflight.append(pool.submit(run_batch, list(pending), bucket))
-      pending.clear()
-      if bucket not in compiled_buckets:  # a bucket's first batch compiles alone, not once per thread
-        collect(0)
-        compiled_buckets.add(bucket)
-
-  index = 0
-  with concurrent.futures.ThreadPoolExecutor(threads, thread_name_prefix="rollout") as pool:
-    try:
-      for path in files:
-        for rec, sc in read_scenarios(path):
-          if sc.scenario_id in sim_ids:
-            raise UserError(f"{path} record {rec}: scenario {sc.scenario_id} appears twice in the scenario files")
-          scene = scene_from_scenario(sc, config.data, index)
-          sim_ids[sc.scenario_id] = submission.sim_agent_ids_of(sc)
-          pending.append((scene, sc.scenario_id))
-          index += 1
-          if len(pending) == batch:
-            flush(pool)
-      flush(pool)
-      collect(0)
-    except BaseException:
-      for f in inflight:
-        f.cancel()
-      raise
+  # The program's in_shardings place each numpy batch (mesh=None here); a bucket's first batch compiles alone.
+  parts = list(rollout_scenes(run_fn, params, table, scenes(), batch, jax.random.key(args.seed), buckets=buckets,
+                              threads=threads, compile_alone=True, convert=scene_arrays, progress=bar.update))
   bar.close()
   if not parts:
     raise UserError(f"{args.scenarios[0]}: no scenarios found")

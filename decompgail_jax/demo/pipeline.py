@@ -228,27 +228,19 @@ def policy_rollouts(model, params, table, scenes, num_rollouts: int, seed: int, 
                     fast_compile: bool = False, threads: int = 1):
   """`num_rollouts` closed-loop rollouts per scene of a policy, as metrics `Rollouts` per scene.
 
-  threads: scene batches run this many at a time (`sim.batches.map_batches`; one compiled program,
+  threads: scene batches run this many at a time (`sim.driver.rollout_scenes`; one compiled program,
   and the same rollouts, since a scene's key is its own)."""
   import jax
-  from decompgail_jax.data.loader import stack_scenes
-  from decompgail_jax.metrics.wosac import Rollouts
-  from decompgail_jax.sim import rollout as sim
-  from decompgail_jax.sim.batches import map_batches
   from decompgail_jax.sim.config import RolloutConfig
+  from decompgail_jax.sim.driver import rollout_scenes
+  from decompgail_jax.sim.output import wosac_rollouts
   rcfg = rollout_cfg or RolloutConfig(num_rollouts=num_rollouts)
   fn = _rollout_fn(model, rcfg, bool(fast_compile))
   # One placement for every policy: a fine-tune's params live on its 1-device mesh (NamedSharding), a
   # restored checkpoint's on the device (SingleDeviceSharding), and jit compiles once per input sharding.
   params = jax.device_put(params, jax.local_devices()[0])
-  key = jax.random.key(seed)
-
-  def run(chunk):
-    sb = stack_scenes(chunk)
-    out = jax.device_get(fn(params, sb, sim.scene_keys(key, sb.scenario_index), table))
-    return [Rollouts(x=out.x[k], y=out.y[k], z=out.z[k], heading=out.heading_10hz[k]) for k in range(len(chunk))]
-
-  return map_batches(run, scenes, batch, threads)
+  return list(rollout_scenes(fn, params, table, [(s, None) for s in scenes], batch, jax.random.key(seed),
+                             threads=threads, convert=wosac_rollouts))
 
 
 # -- compiling ahead ----------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
   model = SmartPolicy(ModelConfig.from_config(config.model))
   params = model.init(key, map_tokens, agent_inputs)                 # one scene; vmap for batches
+  params = init_params(model, table, seed, scene)                    # the same from a Scene (jitted)
   mf = model.apply(params, map_tokens, method=SmartPolicy.encode_map)   # once per scene
   out = model.apply(params, mf, agent_inputs, method=SmartPolicy.forward)  # teacher forcing
   out, cache = model.apply(params, mf, cache, step_inputs, method=SmartPolicy.step)  # rollouts
@@ -10,6 +11,8 @@ Everything is per scene (no batch axis): callers `jax.vmap` over scenes with par
 Dropout / hist-drop run when `deterministic=False` and need `rngs={'dropout': key}`.
 """
 from __future__ import annotations
+
+import functools
 
 import flax.linen as nn
 import jax
@@ -20,11 +23,11 @@ from decompgail_jax.models.agent_decoder import (AgentDecoder, AgentInputs, Agen
 from decompgail_jax.models.layers import numpy_init
 from decompgail_jax.models.map_encoder import MapEncoder, MapFeatures
 from decompgail_jax.models.presets import ModelConfig
-from decompgail_jax.tokens.agent import AgentTokens, VocabTable, token_box_features
-from decompgail_jax.tokens.map import MapTokens
+from decompgail_jax.tokens.agent import AgentTokens, VocabTable, token_box_features, tokenize_scene
+from decompgail_jax.tokens.map import MapTokens, map_tokens as scene_map_tokens
 
 __all__ = ["SmartPolicy", "AgentInputs", "AgentStepInputs", "DecoderCache", "DecoderOutput", "MapFeatures",
-           "agent_inputs", "step_inputs", "init_cache", "cache_from_output", "fast_init", "param_shapes"]
+           "agent_inputs", "step_inputs", "init_cache", "cache_from_output", "fast_init", "init_params", "param_shapes"]
 
 
 class SmartPolicy(nn.Module):
@@ -80,3 +83,19 @@ def fast_init(model: SmartPolicy, seed: int, map_tokens: MapTokens, agents: Agen
   `model.init` (different generator); deterministic given the seed.
   """
   return numpy_init(jax.eval_shape(model.init, jax.random.key(0), map_tokens, agents), seed)
+
+
+def init_params(model: SmartPolicy, table: VocabTable, key, scene, heading_threshold: float = 1.5) -> dict:
+  """`model.init`'s "params" from typed `key` (or an int seed) on one unbatched `scene`.
+
+  Only the scene's shapes matter (a zero scene serves); callable inside jit (e.g. with out_shardings).
+  """
+  if not isinstance(key, jax.Array):
+    key = jax.random.key(int(key))
+  return _init_program(model, float(heading_threshold), key, scene, table)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))  # jitted: an eager Flax init dispatches (and compiles) every op
+def _init_program(model, heading_threshold, key, scene, table):
+  tokens = tokenize_scene(scene, table, heading_threshold)
+  return model.init({"params": key}, scene_map_tokens(scene), agent_inputs(tokens, table, scene.agent_shape))["params"]

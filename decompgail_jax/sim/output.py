@@ -1,7 +1,10 @@
-"""RolloutOutput + its Scene batch -> the project's rollout layout (the `.npz` / submission input).
+"""RolloutOutput + its Scene batch -> the project's rollout layout (the `.npz` / submission input),
+or the metrics' `Rollouts` per scene.
 
   x, y, z, heading: float32 [S, R, A, 80]; object_id: int64 [S, A] (-1 for padding and for agents
   that were not simulated); scenario_id: str [S].
+
+`scene_arrays` and `wosac_rollouts` are `sim.driver.rollout_scenes` conversions (one result per scene).
 """
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ from typing import Sequence
 import numpy as np
 
 from decompgail_jax.data.scene import Scene
+from decompgail_jax.metrics.wosac import Rollouts
 from decompgail_jax.sim.rollout import RolloutOutput
 
 
@@ -31,6 +35,17 @@ def rollout_arrays(out: RolloutOutput, scenes: Scene, scenario_ids: Sequence[str
     keep = np.asarray(keep, bool)
     d = {k: v[keep] for k, v in d.items()}
   return d
+
+
+def scene_arrays(out: RolloutOutput, scenes: Scene, scenario_ids: Sequence[str]) -> list[dict[str, np.ndarray]]:
+  """`rollout_arrays` of a batch, one layout with S = 1 per scene (`concat_arrays` joins them)."""
+  d = rollout_arrays(out, scenes, scenario_ids)
+  return [{k: v[i:i + 1] for k, v in d.items()} for i in range(len(d["scenario_id"]))]
+
+
+def wosac_rollouts(out: RolloutOutput, scenes: Scene, scenario_ids: Sequence) -> list[Rollouts]:
+  """Metrics `Rollouts` [R, A, 80] per scene of a batch, in the scenes' agent order."""
+  return [Rollouts(x=out.x[k], y=out.y[k], z=out.z[k], heading=out.heading_10hz[k]) for k in range(len(scenario_ids))]
 
 
 def concat_arrays(parts: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
