@@ -65,7 +65,7 @@ def build(preset: str, agents: int, rollouts: int, num_scenes: int = 1, map_toke
 
   scenes: stacked host scenes to roll out instead (agents, num_scenes and map_tokens then unused;
   params drawn by `numpy_policy`); devices: the mesh's (default all); model_overrides: ModelConfig fields."""
-  from decompgail_jax.sim import fixtures
+  from decompgail_jax.models import testing as fixtures
   from decompgail_jax.sim.config import RolloutConfig
   from decompgail_jax.sim.rollout import make_rollout_fn, scene_keys
   from decompgail_jax.train.mesh import make_mesh
