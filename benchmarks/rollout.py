@@ -46,17 +46,16 @@ def _scenes(num_scenes: int, agents: int, map_tokens: int, seed: int = 0):
 
 
 def numpy_policy(mcfg, table, scene, seed: int = 0):
-  """(SmartPolicy, params) for one unbatched scene, drawn with numpy (`layers.numpy_init`): nothing
+  """(SmartPolicy, params) for one unbatched scene, drawn with numpy (`policy.fast_init`): nothing
   compiles, where `fixtures.init_policy` compiles the init at the scene's sizes."""
-  from decompgail_jax.models.layers import numpy_init
-  from decompgail_jax.models.policy import SmartPolicy, agent_inputs
+  from decompgail_jax.models.policy import SmartPolicy, agent_inputs, fast_init
   from decompgail_jax.tokens import agent as agent_tok
   from decompgail_jax.tokens import map as map_tok
 
   model = SmartPolicy(mcfg)
   inputs = lambda s: (map_tok.map_tokens(s), agent_inputs(agent_tok.tokenize_scene(s, table), table, s.agent_shape))
   mt, ai = jax.eval_shape(inputs, scene)
-  return model, numpy_init(jax.eval_shape(model.init, jax.random.key(0), mt, ai)["params"], seed)
+  return model, fast_init(model, seed, mt, ai)["params"]
 
 
 def build(preset: str, agents: int, rollouts: int, num_scenes: int = 1, map_tokens: int = 2048, vocab: int = 2048,
