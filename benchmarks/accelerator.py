@@ -1,6 +1,6 @@
 """`bin/benchmark accelerator`: what one accelerator does at WOMD sizes, in one process, in minutes.
 
-  bin/benchmark accelerator --out DIR [--smoke] [--budget-s 450] [--compile-workers N] [--only a,b]
+  bin/benchmark accelerator --out DIR [--smoke] [--budget-s S (450; smoke 3600)] [--compile-workers N] [--only a,b]
   (a GPU host's own Python, no .venv: PYTHONPATH=. python3 -m benchmarks.accelerator --out DIR)
 
 Tiny preset, 128 agent slots and configs/data_womd.py's map sizes, on synthetic scenes of that
@@ -17,7 +17,7 @@ recorded apart from its run), then run one after another: a warm-up call, then t
 end in `block_until_ready`. A program whose XLA memory estimate exceeds the device's memory, or
 that runs out of memory, is rebuilt at half its batch while the budget lasts; every cut and error
 is printed and recorded, and the run goes on. DIR/accelerator.json is rewritten after each section;
-the last line printed is `summary=<json>`. --smoke: the same code at tiny sizes (CPU, under a minute).
+the last line printed is `summary=<json>`. --smoke: the same code at tiny sizes on CPU (minutes on 2 cores, most of it compiling 8 programs).
 """
 from __future__ import annotations
 
@@ -378,12 +378,15 @@ def main(argv=None) -> int:
   start = time.perf_counter()
   p = argparse.ArgumentParser(prog="benchmark accelerator", description=__doc__.splitlines()[0])
   p.add_argument("--out", required=True, help="folder for accelerator.json (created)")
-  p.add_argument("--smoke", action="store_true", help="tiny sizes: the same code on CPU in under a minute")
-  p.add_argument("--budget-s", type=float, default=450.0,
-                 help="seconds for the whole run, set-up included; sections that would not fit are cut")
+  p.add_argument("--smoke", action="store_true", help="tiny sizes: the same code on CPU (minutes on 2 cores: it compiles 8 programs)")
+  p.add_argument("--budget-s", type=float, default=None,
+                 help="seconds for the whole run, set-up included; sections that would not fit are cut (default 450; "
+                      "--smoke: 3600, since it checks the code path, not the speed)")
   p.add_argument("--compile-workers", type=int, default=0, help="programs compiled at once (default: min(8, CPUs))")
   p.add_argument("--only", default="", help=f"comma list of sections (default all: {','.join(SECTIONS)})")
   a = p.parse_args(argv)
+  if a.budget_s is None:
+    a.budget_s = 3600.0 if a.smoke else 450.0
   only = [s for s in a.only.split(",") if s] or list(SECTIONS)
   if bad := [s for s in only if s not in SECTIONS]:
     p.error(f"--only: unknown section(s) {', '.join(bad)} (choose from {', '.join(SECTIONS)})")
