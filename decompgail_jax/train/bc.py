@@ -1,4 +1,5 @@
-"""BC pretraining: label-smoothed next-token cross-entropy, the sharded train / eval steps and the loop.
+"""BC pretraining: label-smoothed next-token cross-entropy, the sharded train / eval steps and BC's
+hooks into the shared training loop (`train.loop`).
 
 `train_and_evaluate(config, workdir)` resumes from the newest checkpoint in `workdir` and continues
 bit-identically to an uninterrupted run: the state holds params, optimizer state (with the
@@ -12,10 +13,8 @@ import dataclasses
 import functools
 import logging
 import math
-import signal
 import sys
-import threading
-from typing import Any, Callable
+from typing import Any, Callable, ClassVar, Iterator
 
 import jax
 import jax.numpy as jnp
@@ -23,10 +22,12 @@ import ml_collections
 import numpy as np
 import optax
 
+from decompgail_jax import pretrained
 from decompgail_jax.errors import UserError
-from decompgail_jax.train import checkpointing, mesh as mesh_lib, metrics_log, optim, state as state_lib
+from decompgail_jax.train import checkpointing, loop, mesh as mesh_lib, metrics_log, optim, state as state_lib
 from decompgail_jax.train import resume_guard, workdir_lock
 from decompgail_jax.train.task import BCTask, DataSpec, TokenPredictions, make_task
+from decompgail_jax.xla_options import compiler_options
 
 _log = logging.getLogger(__name__)
 
@@ -149,7 +150,6 @@ def make_steps(task: BCTask, tx: optax.GradientTransformation, cfg: ml_collectio
   shardings = jax.tree.map(lambda a: a.sharding, abstract_state)
   rep, data = mesh_lib.replicated(mesh), mesh_lib.batch_sharded(mesh)
   kw = dict(predict=task.predict, label_smoothing=float(cfg.label_smoothing), topk=int(cfg.topk))
-  from decompgail_jax.xla_options import compiler_options
   opts = compiler_options(cfg.get("fast_compile", False))
   train = jax.jit(functools.partial(train_step, tx=tx, **kw), in_shardings=(shardings, data),
                   out_shardings=(shardings, rep), donate_argnums=0, compiler_options=opts)
@@ -171,47 +171,13 @@ def evaluate(steps: Steps, params: Any, batches, mesh) -> dict[str, float]:
 
 
 # ----------------------------------------------------------------------------------------------
-# The loop.
+# The loop: `train.loop.run` with BC's hooks.
 
 
-class TrainingDivergedError(UserError):
-  """A non-finite loss or gradient norm: training stops, nothing is saved after the last good step."""
-
-
-class StopSignals:
-  """SIGTERM / SIGINT set a flag; the loop saves a checkpoint at the next update and returns.
-
-  A second SIGINT raises KeyboardInterrupt at once. Handlers are installed only from the main thread.
-  """
-
-  def __init__(self, signals=(signal.SIGTERM, signal.SIGINT)):
-    self.signals = tuple(signals)
-    self.received: int | None = None
-    self._previous = {}
-
-  def handler(self, signum, frame=None) -> None:
-    if self.received is not None and signum == signal.SIGINT:
-      raise KeyboardInterrupt
-    self.received = signum
-
-  def __enter__(self) -> "StopSignals":
-    if threading.current_thread() is threading.main_thread():
-      for s in self.signals:
-        self._previous[s] = signal.signal(s, self.handler)
-    return self
-
-  def __exit__(self, *exc) -> None:
-    for s, prev in self._previous.items():
-      signal.signal(s, prev)
-    self._previous.clear()
-
-  def stop_requested(self) -> bool:
-    """Agreed across processes (any process signalled -> all stop at the same update)."""
-    flag = self.received is not None
-    if jax.process_count() > 1:
-      from jax.experimental import multihost_utils
-      flag = bool(np.any(multihost_utils.process_allgather(np.asarray(flag))))
-    return flag
+# The loop's stop flag and divergence error live in `train.loop`; these names are the ones the CLI
+# and tests have always imported.
+TrainingDivergedError = loop.TrainingDivergedError
+StopSignals = loop.StopSignals
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,20 +191,6 @@ class TrainResult:
   checkpoint_dir: str
 
 
-def _check_finite(window: list[dict], first_update: int, accum: int, ckpt: checkpointing.Checkpointer) -> None:
-  for i, m in enumerate(window):
-    bad = {k: float(m[k]) for k in ("loss", "grad_norm") if not math.isfinite(float(m[k]))}
-    if bad:
-      update = first_update + i // accum + 1
-      last = ckpt.latest_step()
-      where = f"last good checkpoint: step {last} in {ckpt.directory}" if last is not None else \
-          "no checkpoint was saved yet"
-      raise TrainingDivergedError(
-          f"non-finite {', '.join(f'{k}={v}' for k, v in bad.items())} at update {update} (micro step "
-          f"{first_update * accum + i}); stopped without saving; {where} (lower train.learning_rate or "
-          f"train.clip_norm, or check the data)")
-
-
 def _window_means(window: list[dict]) -> dict[str, float]:
   w = np.asarray([m["num_tokens"] for m in window], np.float64)
   wsum = max(float(w.sum()), 1.0)
@@ -248,11 +200,54 @@ def _window_means(window: list[dict]) -> dict[str, float]:
   return out
 
 
+@dataclasses.dataclass(frozen=True)
+class _BCHooks:
+  """BC's part of `loop.run`: one update = `accum` micro steps (records: one per micro step, left
+  on device until the loop's next fetch); log lines are token-weighted means over the window."""
+  finite_keys: ClassVar[tuple[str, ...]] = ("loss", "grad_norm")
+  steps: Steps
+  task: BCTask
+  batches: Iterator
+  mesh: jax.sharding.Mesh
+  accum: int
+  schedule: Callable[[int], Any]
+  wording: loop.Wording
+
+  def step(self, state: state_lib.TrainState, step: int, timer: metrics_log.SectionTimer
+           ) -> tuple[state_lib.TrainState, list[dict]]:
+    records = []
+    for _ in range(self.accum):
+      with timer.section("data"):
+        batch = mesh_lib.shard_batch(next(self.batches), self.mesh)
+      with timer.section("step"):
+        state, m = self.steps.train(state, batch)
+      records.append(m)
+    return state, records
+
+  def evaluate(self, state: state_lib.TrainState, step: int) -> dict[str, float]:
+    return evaluate(self.steps, state.params, self.task.eval_batches(), self.mesh)
+
+  def summarize(self, records: list[dict], step: int, sections: dict[str, float], elapsed: float) -> dict:
+    n_updates = len(records) / self.accum
+    line = _window_means(records)
+    line["lr"] = float(self.schedule(step - 1))
+    busy = elapsed - sections.get("eval", 0.0)
+    line["steps_per_sec"] = n_updates / max(busy, 1e-9)
+    for name in ("data", "step", "checkpoint"):
+      line[f"{'data_wait' if name == 'data' else name}_s"] = sections.get(name, 0.0) / n_updates
+    return line
+
+
+def _wording(accum: int) -> loop.Wording:
+  return loop.Wording(name="bc", unit="update",
+                      diverged_at=lambda update, i: f"update {update} (micro step {(update - 1) * accum + i})",
+                      diverged_hint="lower train.learning_rate or train.clip_norm, or check the data")
+
+
 def _warm_start(cfg: ml_collections.ConfigDict, task: BCTask, tx: optax.GradientTransformation, key: jax.Array,
                 abstract: state_lib.TrainState) -> state_lib.TrainState:
   """A fresh state (step 0, new optimizer, same loop key as a cold start) around the params of
   `train.init_checkpoint`; the vocabulary must match and the params tree must be this model's."""
-  from decompgail_jax import pretrained
   init = pretrained.resolve(str(cfg.init_checkpoint))
   step = int(cfg.get("init_step", -1))
   step = "latest" if step < 0 else step
@@ -330,69 +325,16 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, task: B
                     f"train.grad_accum_steps={accum} (was it written with another accumulation?)")
   update = micro // accum
   steps = make_steps(task, tx, cfg, mesh, abstract)
-  logger = metrics_log.MetricsLogger(workdir, num_updates, update, tensorboard=cfg.tensorboard,
-                                     progress=cfg.progress, desc="bc")
-  timer = metrics_log.SectionTimer()
-  batches = task.train_batches(micro)
-  window: list = []          # device metrics per micro step since the last flush
-  window_start = update      # update index at the start of the window
-  host_window: list = []     # flushed, not yet logged
-  last_metrics: dict = {}
-  stop = StopSignals() if stop is None else stop
-  stopped_by = None
+  hooks = _BCHooks(steps=steps, task=task, batches=task.train_batches(micro), mesh=mesh, accum=accum,
+                   schedule=schedule, wording=_wording(accum))
+  eval_every = int(cfg.eval_every) if task.eval_batches is not None else 0
+  cadence = loop.Cadence(num_steps=num_updates, log_every=int(cfg.log_every),
+                         checkpoint_every=int(cfg.checkpoint_every), eval_every=eval_every)
+  logs = loop.LogSettings(workdir, tensorboard=cfg.tensorboard, progress=cfg.progress, desc="bc")
   try:
-    with stop:
-      while update < num_updates:
-        for _ in range(accum):
-          with timer.section("data"):
-            batch = mesh_lib.shard_batch(next(batches), mesh)
-          with timer.section("step"):
-            state, m = steps.train(state, batch)
-          window.append(m)
-        update += 1
-        logger.advance()
-        stop_now = stop.stop_requested()
-        final = update == num_updates
-        do_eval = bool(cfg.eval_every) and task.eval_batches is not None and (update % cfg.eval_every == 0 or final)
-        do_ckpt = update % cfg.checkpoint_every == 0 or final or do_eval or stop_now
-        do_log = update % cfg.log_every == 0 or final or stop_now
-        if not (do_log or do_ckpt):
-          continue
-        with timer.section("step"):
-          fetched = jax.device_get(window)
-        _check_finite(fetched, window_start, accum, ckpt)
-        host_window.extend(fetched)
-        window, window_start = [], update
-        eval_metrics = None
-        if do_eval:
-          with timer.section("eval"):
-            eval_metrics = evaluate(steps, state.params, task.eval_batches(), mesh)
-          logger.write(update, eval_metrics)
-          last_metrics.update(eval_metrics)
-        if do_ckpt:
-          with timer.section("checkpoint"):
-            ckpt.save(update, state, metrics=eval_metrics)
-        if do_log and host_window:
-          sections, elapsed = timer.reset()
-          n_updates = len(host_window) / accum
-          line = _window_means(host_window)
-          line["lr"] = float(schedule(update - 1))
-          busy = elapsed - sections.get("eval", 0.0)
-          line["steps_per_sec"] = n_updates / max(busy, 1e-9)
-          for name in ("data", "step", "checkpoint"):
-            line[f"{'data_wait' if name == 'data' else name}_s"] = sections.get(name, 0.0) / n_updates
-          logger.write(update, line)
-          last_metrics.update(line)
-          host_window = []
-        if stop_now:
-          stopped_by = stop.received if stop.received is not None else int(signal.SIGTERM)
-          logger.message(f"bc: stopped by signal {stopped_by} at update {update}; checkpoint saved in "
-                         f"{ckpt.directory}")
-          break
-    ckpt.wait()
+    res = loop.run(hooks, state, update, cadence, ckpt, logs, stop)
     best = ckpt.best_step()
   finally:
     ckpt.close()
-    logger.close()
-  return TrainResult(state=state, update=update, stopped_by=stopped_by, last_metrics=last_metrics,
+  return TrainResult(state=res.state, update=res.step, stopped_by=res.stopped_by, last_metrics=res.last_metrics,
                      best_step=best, checkpoint_dir=ckpt.directory)
