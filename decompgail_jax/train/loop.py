@@ -1,10 +1,10 @@
 """The training-loop driver BC and GAIL share: cadence, stop signals, the non-finite guard, logging.
 
-`run(hooks, state, step, cadence, ckpt, logger_settings)` calls `hooks.step` until `cadence.end`
-and after each step decides, by `Cadence.plan`, whether to fetch the step metrics to the host
-(checked for non-finite values), evaluate, checkpoint, log or stop. Steps count whatever the
-trainer counts (BC: optimizer updates, GAIL: iterations); `step` is the number done, so the n-th
-call of `hooks.step` gets n - 1 and everything after it is reported at step n.
+`run(hooks, state, step, cadence, ckpt, log)` calls `hooks.step` until `cadence.last` and after
+each step decides, by `Cadence.plan`, whether to fetch the step's metrics to the host (checked
+for non-finite values), evaluate, checkpoint, log or stop. Steps count whatever the trainer
+counts (BC: optimizer updates, GAIL: iterations); `step` is the number done, so the n-th call of
+`hooks.step` gets n - 1 and everything after it is reported at step n.
 
 Per step, in this order: `hooks.step`, progress bar, stop request; then, at a flush (log or
 checkpoint step, or every step with `Cadence.fetch_every_step`): the metrics since the last
@@ -97,6 +97,7 @@ class Cadence:
 
   @property
   def last(self) -> int:
+    """The step this call ends at."""
     return self.num_steps if self.end is None else self.end
 
   def plan(self, step: int, stop: bool) -> Plan:
@@ -156,7 +157,7 @@ class LogSettings:
 
 @dataclasses.dataclass(frozen=True)
 class LoopEnd(Generic[State]):
-  """How `run` ended: the state, steps done, the stopping signal (None: reached `cadence.end`)
+  """How `run` ended: the state, steps done, the stopping signal (None: reached `cadence.last`)
   and the last value of every metric logged (evaluation ones included)."""
   state: State
   step: int
@@ -207,7 +208,7 @@ def run(hooks: Hooks[State], state: State, step: int, cadence: Cadence, ckpt: ch
         with timer.section("step"):
           fetched = jax.device_get(window)
         check_finite(fetched, window_start, hooks.finite_keys, hooks.wording, ckpt)
-        host.extend(r for records in fetched for r in records)
+        host.extend(r for recs in fetched for r in recs)
         window, window_start = [], step
         eval_metrics = None
         if plan.evaluate:
