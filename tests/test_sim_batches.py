@@ -1,4 +1,4 @@
-"""sim.batches.map_batches: chunks in order, the last one padded, several at once in threads; and
+"""sim.driver.map_batches: chunks in order, the last one padded, several at once in threads; and
 threaded rollout batches (the demo's evaluations) equal sequential ones bit for bit."""
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 from decompgail_jax.data.scene import dummy_scene
 from decompgail_jax.demo import pipeline as pl
 from decompgail_jax.models import testing as fixtures
-from decompgail_jax.sim.batches import map_batches
+from decompgail_jax.sim.driver import map_batches
 
 
 def test_chunks_in_order_padded_and_dropped():

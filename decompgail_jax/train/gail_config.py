@@ -61,7 +61,7 @@ def gail_section() -> ml_collections.ConfigDict:
       train_cache="", eval_cache="", seed=1234, init_step="best",
       global_batch=8,                 # scenes per iteration over all devices (the paper: 80)
       num_iterations=200, log_every=1, eval_every=50, eval_num_scenes=16, eval_batch=8, eval_seed=7,
-      eval_threads=1,                 # eval rollout batches at once (threads; sim.batches)
+      eval_threads=1,                 # eval rollout batches at once (threads; sim.driver)
       checkpoint_every=50, keep=2, progress=True, tensorboard=True,
       # the discriminator's share: updates per iteration, and first iterations that train it alone
       # (the policy's rewards are near-noise until it separates expert from policy samples)

@@ -8,13 +8,12 @@ import numpy as np
 
 from decompgail_jax.data.loader import SceneLoader
 from decompgail_jax.metrics import evaluate as ev
-from decompgail_jax.metrics.wosac import Rollouts
 from decompgail_jax.models.policy import SmartPolicy
 from decompgail_jax.models.presets import ModelConfig
 from decompgail_jax.sim import rollout as rollout_lib
-from decompgail_jax.sim.batches import map_batches
 from decompgail_jax.sim.config import RolloutConfig
-from decompgail_jax.train import mesh as mesh_lib
+from decompgail_jax.sim.driver import rollout_scenes
+from decompgail_jax.sim.output import wosac_rollouts
 
 
 @functools.lru_cache(maxsize=4)
@@ -37,18 +36,11 @@ def evaluate_policy(params, spec_model: ModelConfig, rcfg: RolloutConfig, table,
                     batch: int, threads: int = 1) -> dict[str, float]:
   """WOSAC metrics (JAX) of the policy's rollouts on `scenes`: {"eval/<field>": value}.
 
-  threads: rollout batches at once (`sim.batches.map_batches`; the same rollouts either way)."""
-  run = _eval_rollout_fn(spec_model, rcfg, mesh)
+  threads: rollout batches at once (`sim.driver.rollout_scenes`; the same rollouts either way)."""
   n = mesh.size
-  bs = max(n, (batch // n) * n)
-  key = jax.random.key(seed)
-
-  def one(part):
-    sb = mesh_lib.shard_batch(jax.tree.map(lambda *a: np.stack(a), *part), mesh)
-    out = jax.device_get(run(params, sb, rollout_lib.scene_keys(key, sb.scenario_index), table))
-    return [Rollouts(x=out.x[i], y=out.y[i], z=out.z[i], heading=out.heading_10hz[i]) for i in range(len(part))]
-
-  rolls = map_batches(one, scenes, bs, threads)
+  rolls = list(rollout_scenes(_eval_rollout_fn(spec_model, rcfg, mesh), params, table, [(s, None) for s in scenes],
+                              max(n, (batch // n) * n), jax.random.key(seed), mesh=mesh, threads=threads,
+                              convert=wosac_rollouts))
   res = ev.evaluate_rollouts(scenes, rolls, "2025", scenario_ids=[str(int(s.scenario_index)) for s in scenes])
   m = {f"eval/{k}": float(v) for k, v in res["aggregate"].items()}
   m.update({f"eval/{k}": float(v) for k, v in res["buckets"].items()})

@@ -74,6 +74,7 @@ def check_dropout_prng(impl: str) -> str:
 def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
   """The SMART BC task over `config.train.train_cache` / `config.train.eval_cache` (cache folders)."""
   from decompgail_jax.models.policy import SmartPolicy, agent_inputs
+  from decompgail_jax.models.policy import init_params as policy_init
   from decompgail_jax.models.presets import ModelConfig
   from decompgail_jax.sim import rollout as rollout_lib
   from decompgail_jax.sim.config import RolloutConfig
@@ -115,8 +116,7 @@ def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
 
   def init_params(key: jax.Array) -> Any:
     scene = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), scene_lib.abstract_scene(config.data))
-    _, mt, inp = scene_inputs(scene)
-    return model.init({"params": key}, mt, inp)["params"]
+    return policy_init(model, table, key, scene, heading_threshold)
 
   def predict_scene(params, scene, scene_ok, key):
     train = key is not None
