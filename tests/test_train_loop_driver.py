@@ -10,6 +10,8 @@ import pytest
 
 from decompgail_jax.train import checkpointing, loop, metrics_log
 
+from test_train_loop import StopAt  # bc.StopSignals is loop.StopSignals
+
 WORDING = loop.Wording(name="toy", unit="step", diverged_at=lambda s, i: f"step {s} (record {i})",
                        diverged_hint="lower the toy rate")
 
@@ -53,20 +55,6 @@ class FakeCkpt:
 
   def wait(self):
     self.waited = True
-
-
-class StopAt(loop.StopSignals):
-  """Delivers SIGTERM (through the real handler) at the `at`-th stop check (= after step `at` of the call)."""
-
-  def __init__(self, at):
-    super().__init__()
-    self.at, self.calls = at, 0
-
-  def stop_requested(self):
-    self.calls += 1
-    if self.calls == self.at:
-      self.handler(signal.SIGTERM)
-    return super().stop_requested()
 
 
 def _run(tmp_path, cadence, hooks=None, start=0, stop=None, ckpt=None):
