@@ -7,7 +7,7 @@
 Scene s rolls out with fold_in(base_key, s.scenario_index), so the outputs do not depend on the
 batch size, the threads or the padding. One XLA:CPU program runs its ops one after another and
 leaves part of the cores idle, so two batches in two threads finish sooner than one after the
-other (on 2 cores in 0.67 of the time: `bin/benchmark rollout_threads`, README).
+other (`bin/benchmark rollout_threads`; figures in `docs/performance.md`).
 """
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ from decompgail_jax.train.smart_task import load_vocabulary
 def template_inputs(config: ml_collections.ConfigDict, table: agent_tok.VocabTable, hidden: int):
   """Inputs of one scene at the configured sizes, as shapes only (`jax.ShapeDtypeStruct` trees):
   (map tokens, MapFeatures, AgentInputs), for `eval_shape`-based inits. Traced, never run: run
-  eagerly, tokenizing a zero scene costs ~180 small compiles (~20 s on CPU)."""
+  eagerly, tokenizing a zero scene costs ~180 small compiles."""
   def build():
     scene = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), scene_lib.abstract_scene(config.data))
     tokens = agent_tok.tokenize_scene(scene, table)

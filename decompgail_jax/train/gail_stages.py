@@ -143,8 +143,8 @@ def precompile(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh | None
   """Compiles the iteration's three stages for `config` before any data or checkpoint exists (e.g.
   in a background thread while BC trains on an accelerator), so `train_and_evaluate(config, ...)`
   in this process starts at once; stages shared with runs compiled before are free. Returns
-  compile seconds per stage. workers: stages compiled at once (on 2 CPU cores 2 was no faster than
-  1, `bin/benchmark gail_compile`: XLA's CPU compiler already uses both)."""
+  compile seconds per stage. workers: stages compiled at once (pays only where cores idle:
+  `bin/benchmark gail_compile`)."""
   mesh = mesh_lib.make_mesh() if mesh is None else mesh
   spec, table, abstract = abstract_inputs(config, mesh)
   lowered = lower_stages(spec, mesh, abstract, abstract_batch(config, mesh), table, bool(config.gail.fast_compile))
