@@ -10,16 +10,38 @@
 from __future__ import annotations
 
 import functools
+import importlib.resources
 import json
 import os
 import sys
 import time
 from typing import Sequence
 
+import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from decompgail_jax.compile_ahead import Background
+from decompgail_jax.configlib import load_config
+from decompgail_jax.data import preprocess as prep, scenario as scn
+from decompgail_jax.data.cache import SceneDataSource
+from decompgail_jax.data.loader import Batch, empty_scene_like, stack_scenes
+from decompgail_jax.data.scene import abstract_scene, CURRENT_INDEX, NUM_FUTURE
+from decompgail_jax.data.synthetic import generate
 from decompgail_jax.errors import UserError
+from decompgail_jax.metrics.evaluate import evaluate_rollouts
+from decompgail_jax.metrics.wosac import Rollouts
+from decompgail_jax.models.policy import param_shapes, SmartPolicy
+from decompgail_jax.models.presets import ModelConfig
+from decompgail_jax.sim import output as sim_out, rollout as sim
+from decompgail_jax.sim.config import RolloutConfig
+from decompgail_jax.sim.driver import rollout_scenes
+from decompgail_jax.sim.output import wosac_rollouts
+from decompgail_jax.tokens import agent as agent_tok
+from decompgail_jax.train import bc, checkpointing, gail, mesh as mesh_lib
+from decompgail_jax.train.smart_task import load_vocabulary
+from decompgail_jax.viz import render, trajectories as tj
 from decompgail_jax.xla_options import rollout_compiler_options
 
 SPLIT_CACHE = {"train": "training", "val": "validation", "test": "testing"}
@@ -56,13 +78,11 @@ def stage_times(path: str, sitting: dict[str, float]) -> dict[str, tuple[float, 
 
 def default_vocab_path() -> str:
   """The committed default vocabulary, built from the synthetic training split (bin/build_vocab)."""
-  import importlib.resources
   return str(importlib.resources.files("decompgail_jax") / "assets" / "vocab_synthetic.npz")
 
 
 # -- data ---------------------------------------------------------------------------------------------
 def ensure_data(cfg: ml_collections.ConfigDict) -> dict[str, list[str]]:
-  from decompgail_jax.data.synthetic import generate
   syn = ml_collections.ConfigDict({"output": cfg.data_root, "seed": cfg.seed, "workers": cfg.workers,
                                    "max_tracks": cfg.max_tracks, "splits": cfg.splits.to_dict()})
   t0 = time.time()
@@ -73,7 +93,6 @@ def ensure_data(cfg: ml_collections.ConfigDict) -> dict[str, list[str]]:
 
 
 def ensure_caches(cfg: ml_collections.ConfigDict, data_cfg: ml_collections.ConfigDict) -> dict[str, str]:
-  from decompgail_jax.data import preprocess as prep
   out = {}
   for split, name in SPLIT_CACHE.items():
     d = os.path.join(cfg.cache_root, name)
@@ -86,8 +105,6 @@ def ensure_caches(cfg: ml_collections.ConfigDict, data_cfg: ml_collections.Confi
 
 def load_eval_scenes(cache_dir: str, n: int):
   """The first n scenes of a cache (numpy Scenes) and their scenario ids."""
-  from decompgail_jax.data import preprocess as prep
-  from decompgail_jax.data.cache import SceneDataSource
   src = SceneDataSource(cache_dir)
   ids_table = prep.load_manifest(cache_dir)["scenario_ids"]
   scenes = [src[i] for i in range(min(n, len(src)))]
@@ -104,8 +121,6 @@ BASELINES = (("log_replay", "Log replay"), ("tokenized_log", "Tokenized log"), (
 @functools.lru_cache(maxsize=2)
 def _tokenized_log_fn(heading_threshold: float):
   """`sim.rollout.tokenized_log` of one scene, jitted (every cached scene has the same shapes: one compile)."""
-  import jax
-  from decompgail_jax.sim import rollout as sim
   def tokenized_log_program(scene, table):
     return sim.tokenized_log(scene, table, heading_threshold)
   return jax.jit(tokenized_log_program)
@@ -122,7 +137,6 @@ def baseline_futures(scene, kind: str, table=None, heading_threshold: float = 1.
   stand_still: every agent holds its current (step-10) pose.
   constant_velocity: the current velocity and heading, continued.
   """
-  from decompgail_jax.data.scene import CURRENT_INDEX, NUM_FUTURE
   xyz, head = np.asarray(scene.agent_xyz, np.float32), np.asarray(scene.agent_heading, np.float32)
   cur = CURRENT_INDEX
   now = np.concatenate([xyz[:, cur], head[:, cur, None]], -1)  # [A, 4]
@@ -131,7 +145,6 @@ def baseline_futures(scene, kind: str, table=None, heading_threshold: float = 1.
   if kind == "tokenized_log":
     if table is None:
       raise ValueError("baseline tokenized_log needs the vocabulary table")
-    import jax
     x, y, z, h = jax.device_get(_tokenized_log_fn(float(heading_threshold))(scene, table))
     return np.stack([x, y, z, h], -1).astype(np.float32)
   if kind == "stand_still":
@@ -148,7 +161,6 @@ def baseline_futures(scene, kind: str, table=None, heading_threshold: float = 1.
 def baseline_rollouts(scenes, kind: str, num_rollouts: int, table=None, heading_threshold: float = 1.5) -> list:
   """A baseline's futures (`baseline_futures`; all deterministic, so `num_rollouts` identical copies) as
   metrics `Rollouts` [R, A, 80] per scene, in the scenes' agent order."""
-  from decompgail_jax.metrics.wosac import Rollouts
   out = []
   for s in scenes:
     fut = np.repeat(baseline_futures(s, kind, table, heading_threshold)[None].astype(np.float32), num_rollouts, 0)
@@ -158,7 +170,6 @@ def baseline_rollouts(scenes, kind: str, num_rollouts: int, table=None, heading_
 
 def evaluate(scenes, ids, rollouts, path: str, batch_size: int = 4, key=None) -> dict:
   """WOSAC 2025 metrics of the rollouts, written to `path` (with `key` under "demo": what was scored)."""
-  from decompgail_jax.metrics.evaluate import evaluate_rollouts
   t0 = time.time()
   res = evaluate_rollouts(scenes, rollouts, "2025", scenario_ids=ids, batch_size=batch_size)
   if key is not None:
@@ -188,13 +199,11 @@ def cached_evaluate(scenes, ids, make_rollouts, path: str, key) -> dict:
 @functools.lru_cache(maxsize=4)
 def _rollout_fn(model, rcfg, fast_compile: bool):
   """One jitted rollout per (model, settings): BC and every fine-tune share a single compile."""
-  from decompgail_jax.sim import rollout as sim
   return sim.make_rollout_fn(model, rcfg, compiler_options=rollout_compiler_options(fast_compile))
 
 
 def _on_device(tree):
   """ShapeDtypeStructs of a tree of shapes, placed as `jax.device_put(x, jax.local_devices()[0])` places."""
-  import jax
   dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
   return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=dev), tree)
 
@@ -203,15 +212,6 @@ def precompile_policy_rollouts(config, num_rollouts: int, batch: int, fast_compi
                                top_k: int = 48) -> float:
   """Compiles `policy_rollouts`' program for a policy of `config` (a BC config: model, tokens,
   data) before any params exist; returns the seconds it took."""
-  import jax
-  from decompgail_jax.data.scene import abstract_scene
-  from decompgail_jax.models.policy import SmartPolicy, param_shapes
-  from decompgail_jax.models.presets import ModelConfig
-  from decompgail_jax.sim import rollout as sim
-  from decompgail_jax.sim.config import RolloutConfig
-  from decompgail_jax.tokens import agent as agent_tok
-  from decompgail_jax.train import gail
-  from decompgail_jax.train.smart_task import load_vocabulary
   t0 = time.perf_counter()
   model = SmartPolicy(ModelConfig.from_config(config.model))
   table = agent_tok.vocab_table(load_vocabulary(config.tokens))
@@ -230,10 +230,6 @@ def policy_rollouts(model, params, table, scenes, num_rollouts: int, seed: int, 
 
   threads: scene batches run this many at a time (`sim.driver.rollout_scenes`; one compiled program,
   and the same rollouts, since a scene's key is its own)."""
-  import jax
-  from decompgail_jax.sim.config import RolloutConfig
-  from decompgail_jax.sim.driver import rollout_scenes
-  from decompgail_jax.sim.output import wosac_rollouts
   rcfg = rollout_cfg or RolloutConfig(num_rollouts=num_rollouts)
   fn = _rollout_fn(model, rcfg, bool(fast_compile))
   # One placement for every policy: a fine-tune's params live on its 1-device mesh (NamedSharding), a
@@ -249,8 +245,6 @@ def compile_ahead(cfg: ml_collections.ConfigDict, bc_cfg: ml_collections.ConfigD
   needs them, the programs that do not need BC first: the policy rollouts of the evaluations, each
   fine-tune's three stages (shared stages compile once; the figures reuse DecompGAIL's). It pays where
   cores would idle while the study runs one program at a time, not on 2 cores (configs/demo.py)."""
-  from decompgail_jax.compile_ahead import Background
-  from decompgail_jax.train import gail
   bg = Background(workers=workers)
   bg.submit("policy rollouts", lambda: precompile_policy_rollouts(bc_cfg, int(cfg.num_rollouts), int(cfg.rollout_batch),
                                                                   bool(cfg.fast_compile), int(cfg.top_k)))
@@ -261,7 +255,6 @@ def compile_ahead(cfg: ml_collections.ConfigDict, bc_cfg: ml_collections.ConfigD
 
 # -- training -----------------------------------------------------------------------------------------
 def bc_config(cfg: ml_collections.ConfigDict):
-  from decompgail_jax.configlib import load_config
   return load_config(f"configs/bc_nano.py:{cfg.cache_root}", list(cfg.data_overrides) + list(cfg.model_overrides) + [
       f"train.num_steps={int(cfg.bc_steps)}", f"train.global_batch={int(cfg.bc_batch)}",
       f"train.log_every={max(1, int(cfg.bc_steps) // 20)}",
@@ -273,8 +266,6 @@ def bc_config(cfg: ml_collections.ConfigDict):
 def shipped_bc(name: str, bc_cfg: ml_collections.ConfigDict) -> str:
   """The checkpoint folder of a shipped BC policy, after checking that the demo's model, tokens and
   data sizes are the ones it was trained with (the fine-tunes restore it into them)."""
-  from decompgail_jax.models.presets import ModelConfig
-  from decompgail_jax.train import checkpointing
   try:
     path = checkpointing.resolve_checkpoint(name)
     shipped = ml_collections.ConfigDict(checkpointing.read_checkpoint_config(path))
@@ -292,7 +283,6 @@ def shipped_bc(name: str, bc_cfg: ml_collections.ConfigDict) -> str:
 
 
 def train_bc(cfg: ml_collections.ConfigDict) -> str:
-  from decompgail_jax.train import bc
   workdir = os.path.join(cfg.workdir, "bc")
   t0 = time.time()
   res = bc.train_and_evaluate(bc_config(cfg), workdir)
@@ -305,7 +295,6 @@ def train_bc(cfg: ml_collections.ConfigDict) -> str:
 
 
 def gail_config(cfg: ml_collections.ConfigDict, spec: str, seed: int):
-  from decompgail_jax.configlib import load_config
   path, _, variant = spec.partition(":")
   return load_config(f"{path}:{cfg.cache_root}{',' + variant if variant else ''}",
                      list(cfg.data_overrides) + list(cfg.model_overrides) + [
@@ -319,7 +308,6 @@ def gail_config(cfg: ml_collections.ConfigDict, spec: str, seed: int):
 
 def train_gail(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, bc_workdir: str):
   """Fine-tunes (or resumes) one method and seed; returns (workdir, the final policy params)."""
-  from decompgail_jax.train import gail
   workdir = os.path.join(cfg.workdir, run_slug(name), f"seed{seed}")
   t0 = time.time()
   res = gail.train_and_evaluate(gail_config(cfg, spec, seed), workdir, init=bc_workdir, desc=f"{name} seed {seed}")
@@ -341,11 +329,6 @@ def score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str) -> str:
   (I_t^{sdc,i}: the SDC's interaction realism with agent i; NaN where i is not its neighbour).
   Computed by the fine-tune's own compiled stages (`gail.score_batch`): no program of its own.
   """
-  import jax
-  import jax.numpy as jnp
-  from decompgail_jax.data.loader import Batch, empty_scene_like, stack_scenes
-  from decompgail_jax.sim import output as sim_out
-  from decompgail_jax.train import gail, mesh as mesh_lib
 
   run = gail.load_run(gail_workdir, mesh=mesh_lib.make_mesh())  # the mesh it trained on (train_gail)
   S, k = int(run.config.gail.global_batch), len(scenes)
@@ -398,8 +381,6 @@ def ensure_score_rollouts(gail_workdir: str, scenes, ids, seed: int, path: str, 
 
 def render_score_figures(npz: str, scenario_paths: Sequence[str], out_dir: str) -> dict[str, str]:
   """Figures 5 and 6-7 layouts for the scenes of a `score_rollouts` file."""
-  from decompgail_jax.data import scenario as scn
-  from decompgail_jax.viz import render, trajectories as tj
   ro = tj.load_rollouts(npz)
   wanted = {str(s): i for i, s in enumerate(ro.scenario_id)}
   found = {}
