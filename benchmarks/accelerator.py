@@ -237,6 +237,7 @@ def build_gail(ctx: Context, size: int):
   from benchmarks import gail_stages
   from decompgail_jax.configlib import load_config
   from decompgail_jax.train import gail
+  from decompgail_jax.train.gail_stages import device_limit
   config = load_config(os.path.join(ROOT, "configs", "decompgail.py") + ":" + ctx.sizes.gail_variant)
   config.data.update(ctx.data_fields)
   config.gail.global_batch = size
@@ -246,7 +247,7 @@ def build_gail(ctx: Context, size: int):
   batch = gail_stages.scene_batch(ctx.scenes(size), ctx.mesh)
 
   def run(compiled):
-    r = gail_stages.time_iteration(compiled, abstract, batch, table)
+    r = gail_stages.time_iteration(compiled, abstract, batch, table, device_limit(spec, ctx.mesh))
     it = r["collect_s"] + r["disc_s"] + r["policy_s"]
     return dict(r, batch=size, iteration_s=it, scenes_per_s=size / it, rollouts=int(config.rollout.num_rollouts))
   return lowered, run

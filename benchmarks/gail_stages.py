@@ -44,19 +44,20 @@ def scene_batch(scenes: list, mesh):
   return mesh_lib.shard_batch(Batch(scene=stack_scenes(scenes), mask=np.ones(len(scenes), bool)), mesh)
 
 
-def time_iteration(compiled: dict, abstract, batch, table) -> dict:
+def time_iteration(compiled: dict, abstract, batch, table, limit) -> dict:
   """{"collect_s", "disc_s", "policy_s"} of one iteration of the compiled stages, after a warm-up one
-  (each from a fresh zero state on `abstract`'s shardings: the stages donate theirs)."""
+  (each from a fresh zero state on `abstract`'s shardings: the stages donate theirs). limit: the
+  discriminator stage's neighbour limit (`gail_stages.device_limit`)."""
   import jax
   import jax.numpy as jnp
   out = {}
   for _ in range(2):  # warm-up, then the timed iteration
     st = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype, device=s.sharding), abstract)
     t0 = time.perf_counter()
-    data = jax.block_until_ready(compiled["collect"](st.policy_params, batch, table, jax.random.key(0), st.step))
+    data, _ = jax.block_until_ready(compiled["collect"](st.policy_params, batch, table, jax.random.key(0), st.step))
     t1 = time.perf_counter()
-    _, _, adv, ret, _ = jax.block_until_ready(
-        compiled["disc"](st.disc_params, st.disc_opt_state, data, jax.random.key(0), st.step))
+    _, _, adv, ret, *_ = jax.block_until_ready(
+        compiled["disc"](st.disc_params, st.disc_opt_state, data, jax.random.key(0), st.step, limit))
     t2 = time.perf_counter()
     jax.block_until_ready(compiled["policy"](st.policy_params, st.policy_opt_state, data, adv, ret, st.step))
     t3 = time.perf_counter()
@@ -69,6 +70,7 @@ def bench(method: str, points: int) -> dict:
   from decompgail_jax.configlib import load_config
   from decompgail_jax.demo import pipeline as pl
   from decompgail_jax.train import gail, mesh as mesh_lib
+  from decompgail_jax.train.gail_stages import device_limit
   config = pl.gail_config(load_config("configs/demo.py"), method, 0)
   config.disc.rel_table_points = points
   mesh = mesh_lib.make_mesh()
@@ -79,7 +81,7 @@ def bench(method: str, points: int) -> dict:
     t0 = time.perf_counter()
     compiled[name] = low.compile()
     out[f"{name}_compile_s"] = time.perf_counter() - t0
-  out.update(time_iteration(compiled, abstract, dummy_batch(config, mesh), table))
+  out.update(time_iteration(compiled, abstract, dummy_batch(config, mesh), table, device_limit(spec, mesh)))
   return out
 
 
