@@ -21,6 +21,20 @@ def make_parser(prog: str, description: str) -> argparse.ArgumentParser:
   return p
 
 
+def training_parser(prog: str, description: str, config_help: str = "configs/FILE.py[:ARG]",
+                    init_help: str | None = None) -> argparse.ArgumentParser:
+  """The training commands' shared options: --config, [--init], --workdir, --allow-config-change, overrides."""
+  p = make_parser(prog, description)
+  p.add_argument("--config", required=True, help=config_help)
+  if init_help is not None:
+    p.add_argument("--init", default=None, help=init_help)
+  p.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, tb/)")
+  p.add_argument("--allow-config-change", action="store_true",
+                 help="resume even though training settings (learning rate, steps, batch, ...) differ from the checkpoint's")
+  p.add_argument("overrides", nargs="*", help="config overrides key=value")
+  return p
+
+
 def preset_graphs() -> dict:
   """The policy presets' neighbour graphs {preset: {graph: (radius, cap)}} for the statistics."""
   from decompgail_jax.data.neighbours import preset_graphs as graphs

@@ -13,16 +13,11 @@ from __future__ import annotations
 import sys
 from typing import Sequence
 
-from decompgail_jax.cli.common import make_parser, run, setup_logging
+from decompgail_jax.cli.common import run, setup_logging, training_parser
 
 
 def main(argv: Sequence[str] | None) -> int:
-  p = make_parser("train_bc", "BC pretraining of the motion-token policy")
-  p.add_argument("--config", required=True, help="configs/FILE.py[:ARG]")
-  p.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, tb/)")
-  p.add_argument("--allow-config-change", action="store_true",
-                 help="resume even though training settings (learning rate, steps, batch, ...) differ from the checkpoint's")
-  p.add_argument("overrides", nargs="*", help="config overrides key=value")
+  p = training_parser("train_bc", "BC pretraining of the motion-token policy")
   args = p.parse_args(argv)
   setup_logging()
 

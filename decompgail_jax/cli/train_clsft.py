@@ -12,19 +12,14 @@ from __future__ import annotations
 import os
 from typing import Sequence
 
-from decompgail_jax.cli.common import make_parser, run, setup_logging
+from decompgail_jax.cli.common import run, setup_logging, training_parser
 from decompgail_jax.cli.train_bc import train
 from decompgail_jax.errors import UserError
 
 
 def main(argv: Sequence[str] | None) -> int:
-  p = make_parser("train_clsft", "closed-loop SFT (CAT-K) of a BC policy")
-  p.add_argument("--config", required=True, help="configs/clsft.py[:ARG]")
-  p.add_argument("--init", default=None, help="the BC policy to start from (default: the config's train.init_checkpoint)")
-  p.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, tb/)")
-  p.add_argument("--allow-config-change", action="store_true",
-                 help="resume even though training settings differ from the checkpoint's")
-  p.add_argument("overrides", nargs="*", help="config overrides key=value")
+  p = training_parser("train_clsft", "closed-loop SFT (CAT-K) of a BC policy", "configs/clsft.py[:ARG]",
+                      "the BC policy to start from (default: the config's train.init_checkpoint)")
   args = p.parse_args(argv)
   setup_logging()
 
