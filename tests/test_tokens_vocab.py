@@ -1,4 +1,5 @@
 """Motion vocabulary: k-disks, stand-still token 0, save/load with a content hash."""
+import dataclasses
 import numpy as np
 import pytest
 
@@ -77,3 +78,23 @@ def test_fill_when_data_are_scarce():
   v = tv.build_vocab(segs, _cfg(32))
   assert v.traj.shape == (3, 32, 6, 3)
   assert (v.counts[:, 6:] == 0).all() and (v.counts[:, 0] >= 1).all()
+
+
+def test_map_templates_round_trip_and_enter_the_hash(tmp_path):
+  """A vocabulary may carry SMART's map templates (CAT-K import); without them the hash is unchanged."""
+  from decompgail_jax.tokens.map_templates import arc_templates
+  a = tv.synthetic_vocab(_cfg(), 1000)
+  t = dataclasses.replace(a, map_templates=arc_templates())
+  assert t.content_hash != a.content_hash
+  p = str(tmp_path / "t.npz")
+  tv.save_vocab(t, p)
+  back = tv.load_vocab(p)
+  np.testing.assert_array_equal(back.map_templates, t.map_templates)
+  assert back.content_hash == t.content_hash
+  tv.save_vocab(a, str(tmp_path / "a.npz"))
+  assert tv.load_vocab(str(tmp_path / "a.npz")).map_templates is None
+  z = dict(np.load(p))
+  z["map_templates"] = z["map_templates"][:, :5]
+  np.savez(str(tmp_path / "bad.npz"), **z)
+  with pytest.raises(UserError, match="map_templates"):
+    tv.load_vocab(str(tmp_path / "bad.npz"))

@@ -66,8 +66,9 @@ def catk_preprocess(catk: Path, record: Path, work: Path) -> dict:
     return pickle.load(f)
 
 
-def catk_tokenize(raw: dict, agent_token_file: str):
-  """(tokenized map, tokenized agent, the batch after tokenization) from CAT-K's TokenProcessor in eval mode."""
+def catk_tokenize(raw: dict, agent_token_file: str, map_token_file: str = "map_traj_token5.pkl"):
+  """(tokenized map, tokenized agent, the batch after tokenization) from CAT-K's TokenProcessor in eval mode.
+  Token files are names in CAT-K's src/smart/tokens/ or absolute paths."""
   from omegaconf import DictConfig
   from torch_geometric.data import Batch
   from src.smart.datamodules.target_builder import WaymoTargetBuilderVal
@@ -75,10 +76,18 @@ def catk_tokenize(raw: dict, agent_token_file: str):
 
   batch = Batch.from_data_list([WaymoTargetBuilderVal()(copy.deepcopy(raw))])
   off = DictConfig({"num_k": 1, "temp": 1.0})
-  tp = TokenProcessor(map_token_file="map_traj_token5.pkl", agent_token_file=agent_token_file,
+  tp = TokenProcessor(map_token_file=map_token_file, agent_token_file=agent_token_file,
                       map_token_sampling=off, agent_token_sampling=off).eval()
   tok_map, tok_agent = tp(batch)
   return tok_map, tok_agent, batch
+
+
+def write_map_templates(path: Path) -> None:
+  """Our arc templates (`tokens.map_templates.arc_templates`) as a CAT-K map token file."""
+  from decompgail_jax.tokens.map_templates import SAMPLE_POINTS, arc_templates
+  t = arc_templates().astype(np.float64)
+  with open(path, "wb") as f:
+    pickle.dump({"traj_src": t, "sample_pt": t[:, list(SAMPLE_POINTS)]}, f)
 
 
 def _np(t) -> np.ndarray:
@@ -102,6 +111,8 @@ def random_state_dict(shapes: dict, seed: int) -> dict:
   b = sqrt(6 / (shape[0] + shape[1])) (Xavier-like); 1-D tensors named *norm*.weight ~ 1 + 0.2 N(0, 1);
   every other 1-D tensor (biases, LayerNorm shifts) ~ 0.1 N(0, 1). CAT-K's own initialisation has every
   LayerNorm at 1 / 0 and every bias at 0, which would hide a swapped LayerNorm or a dropped bias.
+  A self-attention layer's attn_prenorm_x_src is one module with its attn_prenorm_x_dst in CAT-K
+  (stored under both names), so it takes x_dst's draw, as a real checkpoint has them equal.
   """
   out = {}
   for i, name in enumerate(sorted(shapes)):
@@ -115,12 +126,17 @@ def random_state_dict(shapes: dict, seed: int) -> dict:
     else:
       v = 0.1 * rng.standard_normal(shape)
     out[name] = v.astype(np.float32)
+  for name in out:
+    twin = name.replace("attn_prenorm_x_src", "attn_prenorm_x_dst")
+    if twin != name and "pt2a_attn_layers" not in name:
+      out[name] = out[twin]
   return out
 
 
 MODEL_SEED = 0
 LOGIT_COLUMNS = np.arange(0, 2048, 32)  # 64 of the 2048 logits per (agent, step), to keep the fixture small
 MAP_ROWS_EVERY = 8  # every 8th map piece's encoder feature
+AGENTS_EVERY = 4  # every 4th agent's intermediate features
 
 
 def _brute_force_torch_cluster():
@@ -152,10 +168,12 @@ def _brute_force_torch_cluster():
   return mod
 
 
-def model_arrays(catk: Path, raw: dict, agent_token_file: str) -> dict:
-  """CAT-K SMART-nano with `random_state_dict` weights on the scene: map-encoder features and
-  teacher-forced logits (eval mode: no dropout, no history drop). OTHER tracks (CAT-K type 3, which
-  its 3-row type embedding cannot index) enter as vehicles, as ours do."""
+def model_arrays(catk: Path, raw: dict, agent_token_file: str, map_token_file: str) -> dict:
+  """CAT-K SMART-nano with `random_state_dict` weights on the scene (eval mode: no dropout, no history
+  drop), with our arc map templates: its exact inputs (`model_in_*`), the map-encoder features after
+  each stage (every 8th piece), the agent node embeddings and block-0 outputs (every 4th agent) and the
+  teacher-forced logits. OTHER tracks (CAT-K type 3, which its 3-row type embedding cannot index)
+  enter as vehicles, as ours do."""
   import torch
   from omegaconf import OmegaConf
   if importlib.util.find_spec("torch_cluster") is not None:
@@ -171,26 +189,58 @@ def model_arrays(catk: Path, raw: dict, agent_token_file: str) -> dict:
   raw = copy.deepcopy(raw)
   t = raw["agent"]["type"]
   raw["agent"]["type"] = torch.where(t > 2, torch.zeros_like(t), t)
-  tok_map, tok_agent, _ = catk_tokenize(raw, agent_token_file)
+  tok_map, tok_agent, _ = catk_tokenize(raw, agent_token_file, map_token_file)
   enc = SMARTDecoder(**cfg, n_token_agent=2048).eval()
   shapes = {k: tuple(v.shape) for k, v in enc.state_dict().items()}
   sd = random_state_dict(shapes, MODEL_SEED)
   enc.load_state_dict({k: torch.from_numpy(v) for k, v in sd.items()}, strict=True)
+  loaded = {k: _np(v) for k, v in enc.state_dict().items()}
+  assert all(np.array_equal(loaded[k], sd[k]) for k in sd), "state dict did not load as drawn"
+
+  seen = {}
+  def keep(name):
+    return lambda mod, args, out: seen.__setitem__(name, _np(out))
+  hooks = [enc.map_encoder.pt2pt_layers[0].register_forward_pre_hook(
+      lambda mod, args: seen.__setitem__("map_in", _np(args[0])))]
+  hooks += [enc.map_encoder.pt2pt_layers[i].register_forward_hook(keep(f"map_{i}"))
+            for i in range(len(enc.map_encoder.pt2pt_layers))]
+  dec = enc.agent_encoder
+  hooks += [dec.fusion_emb.register_forward_hook(keep("agent_emb")),
+            dec.t_attn_layers[0].register_forward_hook(keep("agent_t0")),
+            dec.pt2a_attn_layers[0].register_forward_hook(keep("agent_m0")),
+            dec.a2a_attn_layers[0].register_forward_hook(keep("agent_a0"))]
   torch.manual_seed(0)
   with torch.no_grad():
     map_feature = enc.map_encoder(tok_map)
     pred = enc.agent_encoder(tok_agent, map_feature)
+  for h in hooks:
+    h.remove()
   logits = _np(pred["next_token_logits"])  # [N, 16, 2048]
+  n_agent, n_step = tok_agent["sampled_idx"].shape
   rows = np.arange(0, map_feature["pt_token"].shape[0], MAP_ROWS_EVERY)
+  agents = np.arange(0, n_agent, AGENTS_EVERY)
+  step_major = lambda a: a.reshape(n_step, n_agent, -1).transpose(1, 0, 2)  # CAT-K's [n_step * n_agent, H]
+  stages = {"model_map_in": seen["map_in"][rows]}
+  stages.update({f"model_map_layer{i}": seen[f"map_{i}"][rows] for i in range(len(enc.map_encoder.pt2pt_layers))})
+  stages.update({"model_agent_emb": seen["agent_emb"].reshape(n_agent, n_step, -1)[agents],
+                 "model_agent_t0": seen["agent_t0"].reshape(n_agent, n_step, -1)[agents],
+                 "model_agent_m0": step_major(seen["agent_m0"])[agents],
+                 "model_agent_a0": step_major(seen["agent_a0"])[agents]})
   pos = _np(tok_map["position"]).astype(np.float64)
   near = (np.linalg.norm(pos[:, None] - pos[None], axis=-1) < cfg["pl2pl_radius"]).sum(1) - 1
   if near.max() > 100:  # torch_cluster's max_num_neighbors=100 would then pick an arbitrary subset
     print(f"warning: a map piece has {near.max()} neighbours within {cfg['pl2pl_radius']} m (cap 100)")
+  inputs = {f"model_in_map_{k}": _np(tok_map[k]) for k in ("position", "orientation", "token_idx", "type", "pl_type",
+                                                            "light_type")}
+  inputs.update({f"model_in_agent_{k}": _np(tok_agent[k]) for k in ("sampled_idx", "sampled_pos", "sampled_heading",
+                                                                    "valid_mask", "type", "shape")})
   return {"model_config": np.str_(json.dumps(cfg, sort_keys=True)), "model_seed": np.int64(MODEL_SEED),
           "model_torch_cluster": np.str_(cluster),
           "model_param_names": np.array(sorted(shapes)),
           "model_param_shapes": np.str_(json.dumps({k: list(v) for k, v in shapes.items()}, sort_keys=True)),
-          "model_map_rows": rows, "model_map_max_neighbours": np.int64(near.max()), "model_map_feature": _np(map_feature["pt_token"])[rows],
+          **inputs, **stages, "model_agent_rows": agents,
+          "model_map_rows": rows, "model_map_max_neighbours": np.int64(near.max()),
+          "model_map_feature": _np(map_feature["pt_token"])[rows],
           "model_logit_columns": LOGIT_COLUMNS, "model_logits": logits[..., LOGIT_COLUMNS],
           "model_logits_argmax": logits.argmax(-1), "model_logits_logsumexp": _logsumexp(logits),
           "model_logits_valid": _np(pred["next_token_valid"])}
@@ -250,8 +300,10 @@ def main(argv=None) -> int:
       pickle.dump({"token_all": our_vocab_token_all(OUR_VOCAB)}, f)
     tok_map, tok_catk, batch_catk = catk_tokenize(raw, "agent_vocab_555_s2.pkl")
     _, tok_ours, batch_ours = catk_tokenize(raw, str(vocab_pkl))
+    templates_pkl = tmp / "arc_map_templates.pkl"
+    write_map_templates(templates_pkl)
     if not args.no_model:
-      out.update(model_arrays(catk, raw, str(vocab_pkl)))
+      out.update(model_arrays(catk, raw, str(vocab_pkl), str(templates_pkl)))
 
   out["scenario_id"] = np.str_(raw["scenario_id"])
   for k in ("valid_mask", "role", "id", "type", "position", "heading", "velocity", "shape"):

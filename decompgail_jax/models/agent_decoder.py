@@ -8,7 +8,8 @@ Two entry points share every weight and every formula:
 
 Node input (smart_catk.md 6.3): fusion MLP of [per-type token-box embedding ; Fourier(|m|, angle of
 m) + type embedding + shape MLP], m the 0.5 s displacement, ZEROED when the previous token is
-invalid (P1), so no absolute coordinate ever reaches the model.
+invalid, so no absolute coordinate ever reaches the model (`model.motion_feature = "catk"` keeps
+CAT-K's quirk P1 instead, for its checkpoints).
 """
 from __future__ import annotations
 
@@ -98,10 +99,15 @@ class DecoderOutput:
   graph: AgentGraph
 
 
-def _motion(pos, heading, prev_pos, prev_valid, valid):
-  """[..., 2] = [|m|, angle of m from u(heading)], m = pos - prev_pos; 0 when either end is invalid."""
+def _motion(pos, heading, prev_pos, prev_valid, valid, form: str = "masked"):
+  """[..., 2] = [|m|, angle of m from u(heading)], m = pos - prev_pos; 0 when either end is invalid
+  ("masked"), or with an invalid previous pose taken as the origin ("catk": CAT-K's zero-filled poses)."""
+  if form == "catk":
+    prev_pos, ok = jnp.where(prev_valid[..., None], prev_pos, 0.0), valid
+  else:
+    ok = prev_valid & valid
   f = rel_pose(pos, heading, prev_pos, heading)[..., :2]
-  return jnp.where((prev_valid & valid)[..., None], f, 0.0)
+  return jnp.where(ok[..., None], f, 0.0)
 
 
 @flax.struct.dataclass
@@ -208,7 +214,10 @@ class AgentDecoder(nn.Module):
     pos, head, valid = inp.pos.astype(jnp.float32), inp.heading.astype(jnp.float32), inp.valid
     prev_pos = jnp.concatenate([jnp.zeros_like(pos[:, :1]), pos[:, :-1]], 1)
     prev_valid = jnp.concatenate([jnp.zeros_like(valid[:, :1]), valid[:, :-1]], 1)
-    x = self._embed(inp.token_box, _motion(pos, head, prev_pos, prev_valid, valid), inp.agent_type, inp.shape)
+    motion = _motion(pos, head, prev_pos, prev_valid, valid, c.motion_feature)
+    if c.motion_feature == "catk":
+      motion = motion.at[:, 0].set(0.0)  # CAT-K: the first token has no previous pose, not the origin
+    x = self._embed(inp.token_box, motion, inp.agent_type, inp.shape)
     emb = x
 
     # temporal: slot w is step t-1-w of the same agent
@@ -249,7 +258,7 @@ class AgentDecoder(nn.Module):
            deterministic: bool = True) -> tuple[DecoderOutput, DecoderCache]:
     _, A, W, _ = cache.feats.shape
     pos, head, valid = new.pos.astype(jnp.float32), new.heading.astype(jnp.float32), new.valid
-    x = self._embed(new.token_box, _motion(pos, head, cache.pos[:, 0], cache.valid[:, 0], valid),
+    x = self._embed(new.token_box, _motion(pos, head, cache.pos[:, 0], cache.valid[:, 0], valid, self.cfg.motion_feature),
                     cache.agent_type, cache.shape)
     emb = x
 

@@ -14,13 +14,19 @@ from decompgail_jax.topk import top_k
 
 
 def rel_pose(src_pos, src_head, dst_pos, dst_head):
-  """[..., 3]: [|p_s - p_d|, angle of (p_s - p_d) from u(theta_d), wrap(theta_s - theta_d)]."""
+  """[..., 3]: [|p_s - p_d|, angle of (p_s - p_d) from u(theta_d), wrap(theta_s - theta_d)].
+
+  The angle of a zero offset (a standing agent's motion and temporal edges, coincident map pieces)
+  is 0: atan2 of signed zeros would give pi for headings in (-pi, -pi/2) and 0 otherwise, which
+  breaks rotation invariance; CAT-K's torch sum gives 0 there too."""
   d = src_pos - dst_pos
   c, s = jnp.cos(dst_head), jnp.sin(dst_head)
   along = c * d[..., 0] + s * d[..., 1]
   across = c * d[..., 1] - s * d[..., 0]
   dist = jnp.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
-  return jnp.stack([dist, jnp.arctan2(across, along), wrap_angle(src_head - dst_head)], -1)
+  moved = dist > 0
+  angle = jnp.arctan2(jnp.where(moved, across, 0.0), jnp.where(moved, along, 1.0))
+  return jnp.stack([dist, angle, wrap_angle(src_head - dst_head)], -1)
 
 
 def nearest(dst_pos, src_pos, allowed, k: int, radius: float):

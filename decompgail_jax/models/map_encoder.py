@@ -12,7 +12,8 @@ from decompgail_jax.models.graph import nearest, rel_pose
 from decompgail_jax.models.layers import (FourierEmbedding, GraphAttention, MLPEmbedding, emb_init,
                                           gather_standardized, standardize)
 from decompgail_jax.models.presets import ModelConfig
-from decompgail_jax.tokens.map import MapTokens
+from decompgail_jax.tokens.map import MAP_FEATURE_DIM, MapTokens
+from decompgail_jax.tokens.map_templates import TEMPLATE_DIM
 
 
 @flax.struct.dataclass
@@ -31,6 +32,10 @@ class MapEncoder(nn.Module):
   def __call__(self, tokens: MapTokens, deterministic: bool = True) -> MapFeatures:
     c = self.cfg
     H = c.hidden_dim
+    want = TEMPLATE_DIM if c.map_tokens == "templates" else MAP_FEATURE_DIM
+    if tokens.shape.shape[-1] != want:
+      raise ValueError(f"model.map_tokens={c.map_tokens!r} needs {want} numbers per map token, got "
+                       f"{tokens.shape.shape[-1]} (templates come from the vocabulary's map_templates)")
     x = MLPEmbedding(H, c.mlp_embed_width, name="shape_emb")(tokens.shape)
     x = x + nn.Embed(c.num_point_types, H, embedding_init=emb_init, name="point_type_emb")(tokens.point_type)
     x = x + nn.Embed(c.num_polygon_types, H, embedding_init=emb_init, name="pl_type_emb")(tokens.pl_type)

@@ -98,4 +98,4 @@ def init_params(model: SmartPolicy, table: VocabTable, key, scene, heading_thres
 @functools.partial(jax.jit, static_argnums=(0, 1))  # jitted: an eager Flax init dispatches (and compiles) every op
 def _init_program(model, heading_threshold, key, scene, table):
   tokens = tokenize_scene(scene, table, heading_threshold)
-  return model.init({"params": key}, scene_map_tokens(scene), agent_inputs(tokens, table, scene.agent_shape))["params"]
+  return model.init({"params": key}, scene_map_tokens(scene, table.map_templates), agent_inputs(tokens, table, scene.agent_shape))["params"]

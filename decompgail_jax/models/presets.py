@@ -12,6 +12,9 @@ import ml_collections
 
 from decompgail_jax.models.layers import check_attention, rel_pose_table
 
+MAP_TOKEN_FORMS = ("points", "templates")  # `ModelConfig.map_tokens`: the first is the default
+MOTION_FEATURES = ("masked", "catk")  # `ModelConfig.motion_feature`
+
 PRESETS = {
     # name: (hidden, heads, head_dim, map layers, agent blocks, pl2pl, pl2a, a2a radius (m), window tokens,
     #        K map-map, K map->agent, K agent-agent)
@@ -48,6 +51,11 @@ class ModelConfig:
     edges are masked anyway); temporal distances beyond temporal_max_dist metres are clamped.
   attention: how `layers.GraphAttention` is evaluated, "associative" (fastest on CPU) or "per_edge"
     (per-edge keys and values: wide matmuls for an accelerator); same parameters and results.
+  map_tokens: "points" (each piece's own 3 points, 6 numbers) or "templates" (SMART's: the nearest
+    of the vocabulary's map templates, 22 numbers; `VocabTable.map_templates`, CAT-K checkpoints).
+  motion_feature: the node input's 0.5 s displacement when the previous token is invalid: "masked"
+    (zero) or "catk" (CAT-K's quirk P1: the previous pose counts as the origin, so |m| is the distance
+    from the global origin; only for CAT-K checkpoints, it breaks SE(2) invariance).
   """
   name: str = "tiny"
   hidden_dim: int = 128
@@ -76,9 +84,14 @@ class ModelConfig:
   rel_table_points: int = 1024
   temporal_max_dist: float = 150.0
   attention: str = "associative"
+  map_tokens: str = "points"
+  motion_feature: str = "masked"
 
   def __post_init__(self):
     check_attention(self.attention)
+    for field, allowed in (("map_tokens", MAP_TOKEN_FORMS), ("motion_feature", MOTION_FEATURES)):
+      if getattr(self, field) not in allowed:
+        raise ValueError(f"model.{field}={getattr(self, field)!r}: choose from {', '.join(allowed)}")
 
   def rel_table(self, max_dist: float, steps: int = 0) -> tuple:
     """`layers.rel_pose_table` at this model's `rel_table_points`."""

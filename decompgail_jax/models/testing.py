@@ -87,7 +87,7 @@ def tiny_setup(num_agents: int = 6, num_real_agents: int = 5, num_map: int = 24,
   scene = dummy_scene(np.random.default_rng(seed), max_agents=num_agents, max_map_tokens=num_map,
                       num_real_agents=num_real_agents)
   tokens = jax.jit(ta.tokenize_scene)(scene, table)
-  mt = tm.map_tokens(scene)
+  mt = tm.map_tokens(scene, table.map_templates)
   agents = pol.agent_inputs(tokens, table, jnp.asarray(scene.agent_shape))
   model = pol.SmartPolicy(cfg)
   params = pol.fast_init(model, seed, mt, agents)

@@ -87,7 +87,7 @@ def prepare_scene(policy_params, model: SmartPolicy, table: agent_tok.VocabTable
   discriminator's expert samples stay the clean tokenized log."""
   tokens = agent_tok.tokenize_scene(scene, table, heading_threshold)
   bc_tokens = tokens if bc_noise is None else agent_tok.tokenize_scene(scene, table, heading_threshold, noise=bc_noise)
-  mt = map_tok.map_tokens(scene)
+  mt = map_tok.map_tokens(scene, table.map_templates)
   mf = jax.lax.stop_gradient(model.apply({"params": policy_params}, mt, method=SmartPolicy.encode_map))
   sim = ro.agent_valid
   expert = agent_inputs(tokens, table, scene.agent_shape, valid=tokens.valid & sim[:, None])

@@ -176,7 +176,7 @@ def _rollout_scene(params, model: SmartPolicy, table: agent_tok.VocabTable, scen
   """One scene (no batch axis) -> RolloutOutput fields without the S axis."""
   variables = {"params": params}
   tokens = agent_tok.tokenize_scene(scene, table, cfg.heading_threshold)
-  mf = model.apply(variables, map_tok.map_tokens(scene), method=SmartPolicy.encode_map)
+  mf = model.apply(variables, map_tok.map_tokens(scene, table.map_templates), method=SmartPolicy.encode_map)
   atype = tokens.agent_type
   A = atype.shape[0]
   sim = simulated_agents(scene)

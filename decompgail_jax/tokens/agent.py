@@ -27,10 +27,12 @@ class VocabTable:
   traj: f32 [3, V, 6, 3]      (x, y, heading) of each token's 6 poses, frame of pose 0.
   boxes: f32 [3, V, 6, 4, 2]  canonical boxes at those poses.
   box_size: f32 [3, 2]        canonical (length, width) per type.
+  map_templates: f32 [N, 11, 2] SMART's map-token templates (`model.map_tokens = "templates"`), or None.
   """
   traj: jnp.ndarray
   boxes: jnp.ndarray
   box_size: jnp.ndarray
+  map_templates: jnp.ndarray | None = None
 
   @property
   def end_box(self) -> jnp.ndarray:
@@ -39,8 +41,10 @@ class VocabTable:
 
 
 def vocab_table(vocab: Vocab) -> VocabTable:
+  templates = getattr(vocab, "map_templates", None)
   return VocabTable(traj=jnp.asarray(vocab.traj), boxes=jnp.asarray(vocab.boxes),
-                    box_size=jnp.asarray(vocab.box_size))
+                    box_size=jnp.asarray(vocab.box_size),
+                    map_templates=None if templates is None else jnp.asarray(templates, jnp.float32))
 
 
 @flax.struct.dataclass

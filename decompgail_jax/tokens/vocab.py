@@ -46,12 +46,15 @@ class Vocab:
   tolerance: f32 [3]       k-disks tolerance used per type (metres).
   counts: i32 [3, V]       snippets in each token's disk (0 for filler tokens).
   version: int             file-format version.
+  map_templates: f32 [N, 11, 2] or None: SMART's map-token templates (a vocabulary imported from
+    CAT-K carries them; `tokens.map_templates`).
   """
   traj: np.ndarray
   box_size: np.ndarray
   tolerance: np.ndarray
   counts: np.ndarray
   version: int = VOCAB_FORMAT_VERSION
+  map_templates: np.ndarray | None = None
 
   @property
   def size(self) -> int:
@@ -66,11 +69,13 @@ class Vocab:
 
   @property
   def content_hash(self) -> str:
-    """16 hex digits of sha256 over the format version, the poses and the box sizes."""
+    """16 hex digits of sha256 over the format version, the poses, the box sizes and any map templates."""
     h = hashlib.sha256()
     h.update(np.int64(self.version).tobytes())
     h.update(np.ascontiguousarray(self.traj, np.float32).tobytes())
     h.update(np.ascontiguousarray(self.box_size, np.float32).tobytes())
+    if self.map_templates is not None:  # absent: the hash of a vocabulary without templates is unchanged
+      h.update(np.ascontiguousarray(self.map_templates, np.float32).tobytes())
     return h.hexdigest()[:16]
 
 
@@ -81,10 +86,11 @@ def save_vocab(vocab: Vocab, path: str) -> None:
   fd, tmp = tempfile.mkstemp(prefix=".vocab-", suffix=".npz", dir=d)
   os.close(fd)
   try:
+    extra = {} if vocab.map_templates is None else {"map_templates": vocab.map_templates.astype(np.float32)}
     np.savez(tmp, version=np.int64(vocab.version), traj=vocab.traj.astype(np.float32),
              box_size=vocab.box_size.astype(np.float32), tolerance=vocab.tolerance.astype(np.float32),
              counts=vocab.counts.astype(np.int32), content_hash=np.str_(vocab.content_hash),
-             type_names=np.array(tokcfg.TYPE_NAMES))
+             type_names=np.array(tokcfg.TYPE_NAMES), **extra)
     os.replace(tmp, path)
   finally:
     if os.path.exists(tmp):
@@ -111,9 +117,12 @@ def load_vocab(path: str) -> Vocab:
   traj = d["traj"]
   if traj.ndim != 4 or traj.shape[0] != NUM_TYPES or traj.shape[2:] != (POSES_PER_TOKEN, 3):
     raise UserError(f"{path}: vocabulary field 'traj' has shape {traj.shape}, expected (3, V, 6, 3)")
+  templates = d.get("map_templates")
+  if templates is not None and (templates.ndim != 3 or templates.shape[1:] != (11, 2)):
+    raise UserError(f"{path}: vocabulary field 'map_templates' has shape {templates.shape}, expected (N, 11, 2)")
   v = Vocab(traj=traj.astype(np.float32), box_size=d["box_size"].astype(np.float32),
             tolerance=d["tolerance"].astype(np.float32), counts=d["counts"].astype(np.int32),
-            version=int(d["version"]))
+            version=int(d["version"]), map_templates=None if templates is None else templates.astype(np.float32))
   if v.content_hash != str(d["content_hash"]):
     raise UserError(f"{path}: vocabulary field 'content_hash' {str(d['content_hash'])} does not match the content "
                     f"({v.content_hash})")

@@ -28,7 +28,7 @@ def template_inputs(config: ml_collections.ConfigDict, table: agent_tok.VocabTab
   def build():
     scene = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), scene_lib.abstract_scene(config.data))
     tokens = agent_tok.tokenize_scene(scene, table)
-    mt = map_tok.map_tokens(scene)
+    mt = map_tok.map_tokens(scene, table.map_templates)
     M = mt.pos.shape[0]
     mf = MapFeatures(feat=jnp.zeros((M, hidden), jnp.float32), pos=mt.pos, theta=mt.theta, mask=mt.mask)
     return mt, mf, agent_inputs(tokens, table, scene.agent_shape)

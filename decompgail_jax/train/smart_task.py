@@ -112,7 +112,7 @@ def make_task(config: ml_collections.ConfigDict, spec: DataSpec) -> BCTask:
 
   def scene_inputs(scene, noise=None):
     tokens = agent_tok.tokenize_scene(scene, table, heading_threshold, noise=noise)
-    return tokens, map_tok.map_tokens(scene), agent_inputs(tokens, table, scene.agent_shape)
+    return tokens, map_tok.map_tokens(scene, table.map_templates), agent_inputs(tokens, table, scene.agent_shape)
 
   def init_params(key: jax.Array) -> Any:
     scene = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), scene_lib.abstract_scene(config.data))
