@@ -320,3 +320,31 @@ def synthetic_vocab(cfg: ml_collections.ConfigDict, segments_per_type: int = 200
   rng = np.random.default_rng(int(cfg.seed) + 1000)
   segs = [kinematic_segments(rng, segments_per_type, k) for k in range(NUM_TYPES)]
   return build_vocab(segs, cfg)
+
+
+# ------------------------------------------------------------------------------------------------
+# CAT-K token files.
+
+def vocab_from_catk_boxes(token_all: dict, map_templates: np.ndarray | None = None) -> Vocab:
+  """A `Vocab` from CAT-K's agent token file content {"veh" | "ped" | "cyc": [V, 6, 4, 2]}: each token's
+  6 canonical boxes (corners front-left, front-right, rear-right, rear-left) in the frame of its start
+  pose. Poses are the box centres with the heading of rear-left -> front-left; the box size per type is
+  the mean side length. Tolerances and counts are unknown there (0)."""
+  trajs, sizes = [], []
+  for name in tokcfg.TYPE_NAMES:
+    if name not in token_all:
+      raise UserError(f"CAT-K agent token file: field {name!r} missing")
+    b = np.asarray(token_all[name], np.float64)
+    if b.ndim != 4 or b.shape[1:] != (POSES_PER_TOKEN, 4, 2):
+      raise UserError(f"CAT-K agent token file: field {name!r} has shape {b.shape}, expected (V, 6, 4, 2)")
+    centre = b.mean(2)
+    front = b[:, :, 0] - b[:, :, 3]
+    heading = np.arctan2(front[..., 1], front[..., 0])
+    trajs.append(np.concatenate([centre, heading[..., None]], -1))
+    sizes.append([np.linalg.norm(front, axis=-1).mean(), np.linalg.norm(b[:, :, 0] - b[:, :, 1], axis=-1).mean()])
+  if len({t.shape[0] for t in trajs}) != 1:
+    raise UserError(f"CAT-K agent token file: vocabulary sizes differ by type {[t.shape[0] for t in trajs]}")
+  V = trajs[0].shape[0]
+  return Vocab(traj=np.stack(trajs).astype(np.float32), box_size=np.asarray(sizes, np.float32),
+               tolerance=np.zeros(NUM_TYPES, np.float32), counts=np.zeros((NUM_TYPES, V), np.int32),
+               map_templates=None if map_templates is None else np.asarray(map_templates, np.float32))
