@@ -78,6 +78,16 @@ def test_import_writes_a_workdir_that_restores(catk_files, tmp_path):
   head = sum(v.size for k, v in flat.items() if k[:2] == cw.OURS_ONLY)
   assert summary["params"] == checkpointing.count_params(params) == n_catk + head
 
+  # --model-from-init: a fine-tune config takes the imported architecture and vocabulary, keeps its runtime fields
+  from decompgail_jax.cli.common import RUNTIME_MODEL_FIELDS, model_from_checkpoint
+  from decompgail_jax.configlib import load_config
+  gail = load_config("configs/decompgail.py", ["model.dropout=0.0"])
+  model_from_checkpoint(gail, str(out))
+  assert gail.model.map_tokens == "templates" and gail.model.num_map_layers == 2 and gail.model.dropout == 0.0
+  assert gail.tokens.vocab_path == config.tokens.vocab_path
+  assert {k: gail.model[k] for k in config.model if k not in RUNTIME_MODEL_FIELDS} == \
+      {k: config.model[k] for k in config.model if k not in RUNTIME_MODEL_FIELDS}
+
 
 def test_import_errors_are_one_line(catk_files, tmp_path, capsys):
   root, _, _ = catk_files
@@ -93,6 +103,11 @@ def test_import_errors_are_one_line(catk_files, tmp_path, capsys):
   fails(["--checkpoint", str(root / "sd.npz"), "--agent-tokens", "nope.pkl", *argv], "nope.pkl: CAT-K agent token file not found")
   np.savez(tmp_path / "nodec.npz", x=np.zeros(2))
   fails(["--checkpoint", str(tmp_path / "nodec.npz"), *argv], "'__decoder_config__' missing")
+  from decompgail_jax.cli import train_gail
+  with pytest.raises(SystemExit):
+    import_catk.run(train_gail.main, ["--config", "configs/decompgail.py", "--workdir", str(tmp_path / "g"),
+                                      "--model-from-init"])
+  assert "--model-from-init needs --init" in capsys.readouterr().err
   if importlib.util.find_spec("torch") is None:
     (tmp_path / "a.ckpt").write_bytes(b"\0")
     fails(["--checkpoint", str(tmp_path / "a.ckpt"), *argv], "needs torch")

@@ -28,11 +28,33 @@ def training_parser(prog: str, description: str, config_help: str = "configs/FIL
   p.add_argument("--config", required=True, help=config_help)
   if init_help is not None:
     p.add_argument("--init", default=None, help=init_help)
+  if init_help is not None:
+    p.add_argument("--model-from-init", action="store_true",
+                   help="take the model architecture and the vocabulary from --init's checkpoint (e.g. a "
+                        "bin/import_catk workdir); the config keeps its runtime model fields "
+                        f"({', '.join(RUNTIME_MODEL_FIELDS)})")
   p.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, tb/)")
   p.add_argument("--allow-config-change", action="store_true",
                  help="resume even though training settings (learning rate, steps, batch, ...) differ from the checkpoint's")
   p.add_argument("overrides", nargs="*", help="config overrides key=value")
   return p
+
+
+RUNTIME_MODEL_FIELDS = ("dropout", "hist_drop_prob", "attention", "rel_table_points")  # not architecture
+
+
+def model_from_checkpoint(config, checkpoint: str) -> None:
+  """config.model (but RUNTIME_MODEL_FIELDS) and config.tokens from `checkpoint`'s stored config, in place."""
+  import ml_collections
+
+  from decompgail_jax.train import checkpointing
+  stored = checkpointing.read_checkpoint_config(checkpoint)
+  for section in ("model", "tokens"):
+    if section not in stored:
+      raise UserError(f"{checkpoint}: its config has no {section!r} section to take (--model-from-init)")
+  keep = {k: config.model[k] for k in RUNTIME_MODEL_FIELDS if k in config.get("model", {})}
+  config.model = ml_collections.ConfigDict({**stored["model"], **keep})
+  config.tokens = ml_collections.ConfigDict(stored["tokens"])
 
 
 def preset_graphs() -> dict:

@@ -9,7 +9,8 @@ run time, never copied into this repository): the agent vocabulary named by the 
 (else --agent-tokens) and the map templates (--map-tokens). Writes WORKDIR/vocab_catk.npz (agent
 tokens and map templates, our format) and WORKDIR/checkpoints/STEP (state {"params"}, the run config:
 --config with the model section CAT-K's, `model.map_tokens = "templates"`, `model.motion_feature =
-"catk"`). `bin/rollout`, `bin/evaluate`, `bin/export_submission` and `bin/train_gail --init` take it.
+"catk"`). `bin/rollout`, `bin/evaluate` and `bin/export_submission` take it; `bin/train_gail` and `bin/train_clsft`
+with `--init WORKDIR --model-from-init` (the architecture and vocabulary from it).
 """
 from __future__ import annotations
 

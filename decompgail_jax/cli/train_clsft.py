@@ -33,6 +33,11 @@ def main(argv: Sequence[str] | None) -> int:
                     "needs k >= 1 (configs/clsft.py sets 32; plain BC is bin/train_bc)")
   if args.init:
     config.train.init_checkpoint = args.init
+  if args.model_from_init:
+    if not config.train.get("init_checkpoint"):
+      raise UserError("--model-from-init needs --init (or train.init_checkpoint)")
+    from decompgail_jax.cli.common import model_from_checkpoint
+    model_from_checkpoint(config, config.train.init_checkpoint)
   resuming = os.path.isdir(os.path.join(args.workdir, "checkpoints"))
   if not config.train.get("init_checkpoint") and not resuming:
     raise UserError(f"{args.workdir}: no checkpoint to resume and no policy to start from; pass --init BC_WORKDIR")

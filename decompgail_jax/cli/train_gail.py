@@ -25,6 +25,12 @@ def main(argv: Sequence[str] | None) -> int:
   # The config first: a bad one is one error line, before the device log (loading it starts no backend).
   from decompgail_jax.configlib import load_config
   config = load_config(args.config, args.overrides)
+  if args.model_from_init:
+    if not args.init:
+      from decompgail_jax.errors import UserError
+      raise UserError("--model-from-init needs --init")
+    from decompgail_jax.cli.common import model_from_checkpoint
+    model_from_checkpoint(config, args.init)
   from decompgail_jax.train import mesh as mesh_lib
   mesh_lib.maybe_initialize_distributed()
   from decompgail_jax.train import gail

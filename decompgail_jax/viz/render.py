@@ -13,7 +13,14 @@ import dataclasses
 import os
 import tempfile
 
+import imageio.v3 as iio
 import numpy as np
+from matplotlib import colormaps
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.cm import ScalarMappable
+from matplotlib.collections import LineCollection, PolyCollection
+from matplotlib.colors import Normalize, to_rgba_array
+from matplotlib.figure import Figure
 
 from decompgail_jax.data import scenario as scn
 from decompgail_jax.viz.trajectories import Trajectories, logged_trajectories
@@ -157,7 +164,6 @@ def draw_map(ax, scenario: scn.Scenario) -> list[tuple]:
 
   Returns [(collection, Culled, is_polygon)] for `cull_map`, which keeps only the pieces in view.
   """
-  from matplotlib.collections import LineCollection, PolyCollection
 
   culled = []
 
@@ -230,9 +236,6 @@ class ScenePainter:
 
   def __init__(self, ax, scenario: scn.Scenario, sim: Trajectories | None = None, coloring: Coloring | None = None,
                radius: float = 70.0, trail: int = 10, title: bool = True):
-    from matplotlib import colormaps
-    from matplotlib.collections import LineCollection, PolyCollection
-    from matplotlib.colors import Normalize, to_rgba_array
 
     self.ax, self.scenario, self.sim, self.coloring = ax, scenario, sim, coloring
     self.radius, self.trail = float(radius), int(trail)
@@ -286,7 +289,6 @@ class ScenePainter:
     on = dms.present[t]
     pts, states = dms.stop_point[t, on, :2], dms.state[t, on]
     styles = [SIGNAL_STYLE.get(int(s), SIGNAL_STYLE[scn.SIGNAL_UNKNOWN]) for s in states]
-    from matplotlib.colors import to_rgba_array
     col = to_rgba_array([c for c, _, _ in styles]) if styles else np.zeros((0, 4))
     arrow = np.asarray([a for _, a, _ in styles], bool)
     flash = np.asarray([f for _, _, f in styles], bool)
@@ -359,15 +361,12 @@ class ScenePainter:
     """Adds the colorbar of the colouring (if any) beside `axes` (default: this painter's Axes)."""
     if self.coloring is None:
       return None
-    from matplotlib.cm import ScalarMappable
     sm = ScalarMappable(norm=self.norm, cmap=self.cmap)
     return fig.colorbar(sm, ax=axes if axes is not None else self.ax, fraction=0.046, pad=0.02,
                         label=self.coloring.label)
 
 
 def _new_figure(width_px: int, height_px: int, dpi: int = 100):
-  from matplotlib.backends.backend_agg import FigureCanvasAgg
-  from matplotlib.figure import Figure
 
   fig = Figure(figsize=(width_px / dpi, height_px / dpi), dpi=dpi)
   FigureCanvasAgg(fig)
@@ -394,7 +393,6 @@ class FrameRenderer:
     self.painter = ScenePainter(ax, scenario, sim, coloring, radius=radius, trail=trail)
     if coloring is not None:
       cax = self.fig.add_axes((0.86, 0.1, 0.03, 0.76))
-      from matplotlib.cm import ScalarMappable
       self.fig.colorbar(ScalarMappable(norm=self.painter.norm, cmap=self.painter.cmap), cax=cax,
                         label=coloring.label)
 
@@ -437,7 +435,6 @@ def render_panels(scenarios, sims=None, colorings=None, steps=None, ncols: int |
   if colored:
     first = next(p for p in painters if p.coloring is not None)
     cax = fig.add_axes((1.0 - extra + 0.02, 0.1, 0.025, 0.8))
-    from matplotlib.cm import ScalarMappable
     fig.colorbar(ScalarMappable(norm=first.norm, cmap=first.cmap), cax=cax, label=first.coloring.label)
   return figure_rgb(fig)
 
@@ -485,7 +482,6 @@ def atomic_target(path: str | os.PathLike, suffix: str) -> str:
 
 def save_png(path: str | os.PathLike, image: np.ndarray) -> str:
   """Writes uint8 [H, W, 3] `image` to `path` as PNG, atomically."""
-  import imageio.v3 as iio
 
   tmp = atomic_target(path, ".png")
   try:

@@ -12,11 +12,16 @@ from __future__ import annotations
 import glob
 import json
 import os
+import sys
 
 import numpy as np
+from scipy.spatial import cKDTree
+from tqdm import tqdm
 
+from decompgail_jax.data import neighbours as nbr
+from decompgail_jax.data.preprocess import build_scene
 from decompgail_jax.data.scenario import TYPE_NAMES, Scenario, read_scenarios
-from decompgail_jax.errors import UserError
+from decompgail_jax.errors import ScenarioError, UserError
 
 DT = 0.1
 PCTS = (1, 5, 25, 50, 75, 95, 99)
@@ -88,7 +93,6 @@ def offroad_points(edges, q: np.ndarray) -> np.ndarray:
   `edges` is the `Polylines` of road edges. At a vertex shared by the two nearest segments the WOSAC
   rule applies: a convex vertex is on-road only if both segments say so, a reflex one if either does.
   """
-  from scipy.spatial import cKDTree
 
   if edges.num_points < 2 or len(q) == 0:
     return np.zeros(len(q), bool)
@@ -278,8 +282,6 @@ def stats_for_paths(paths, progress: bool = True, data_cfg=None, neighbour_targe
                     graphs: dict | None = None) -> dict:
   """`dataset_stats` of every scenario in `paths`; with a data config also "neighbours" (`neighbour_stats`
   of the scenes `preprocess.build_scene` makes at that config), in the same pass over the files."""
-  from tqdm import tqdm
-  import sys
 
   scenes = []
 
@@ -298,9 +300,6 @@ def stats_for_paths(paths, progress: bool = True, data_cfg=None, neighbour_targe
 
 def _scene_histograms(sc: Scenario, data_cfg, graphs: dict, max_targets: int | None):
   """The scene's neighbour histograms at every preset's radii, or None when it does not fit the config."""
-  from decompgail_jax.data import neighbours as nbr
-  from decompgail_jax.data.preprocess import build_scene
-  from decompgail_jax.errors import ScenarioError
   try:
     scene, _ = build_scene(sc, data_cfg)
   except ScenarioError:
@@ -311,7 +310,6 @@ def _scene_histograms(sc: Scenario, data_cfg, graphs: dict, max_targets: int | N
 def neighbour_stats(per_scene: list, graphs: dict, max_targets: int | None = None) -> dict:
   """scenes / skipped (did not fit the data config), targets_per_scene, and per preset and graph the
   histogram summary at the preset's cap (neighbours.preset_table) from per-scene histograms."""
-  from decompgail_jax.data import neighbours as nbr
   hists = {}
   for h in per_scene:
     if h is not None:
@@ -341,7 +339,6 @@ def format_summary(st: dict) -> str:
   lines.append(f"map features per scenario: {json.dumps(st['map_features_per_scenario'])}")
   lines.append(f"signals: {json.dumps(st['signals'])}")
   if "neighbours" in st:
-    from decompgail_jax.data import neighbours as nbr
     nb = st["neighbours"]
     k = nb["targets_per_scene"]
     lines.append(nbr.format_table(nb["table"], f"neighbours within radius per target, {nb['scenes']} scenes "
