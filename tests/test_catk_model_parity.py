@@ -188,3 +188,43 @@ def test_zero_offset_angle_is_zero_in_every_quadrant():
   head = jnp.asarray([0.3, 2.0, -2.0, -0.5, np.pi, -np.pi / 2 - 0.1])
   p = jnp.broadcast_to(jnp.asarray([1234.5, -987.25]), (6, 2))
   np.testing.assert_array_equal(np.asarray(rel_pose(p, head, p, head))[:, :2], 0.0)
+
+
+def test_rollout_replay_matches_catk_inference(ref, cfg, inputs, state_dict):
+  """CAT-K's closed-loop `inference` (the token nearest the log among all 2048 each step), replayed
+  through our incremental `step` with its chosen tokens, poses and validity: the same logits at every
+  one of the 16 steps, and our token -> pose update gives CAT-K's poses (float32 at ~5 km: 1 mm)."""
+  mt, agents = inputs
+  table = ta.vocab_table(load_vocab("package:vocab_synthetic.npz"))
+  atype = agents.agent_type
+  idx, pos, head, valid = (jnp.asarray(ref[f"model_roll_{k}"]) for k in ("idx", "pos", "head", "valid"))
+  hist = AgentInputs(pos=pos[:, :2], heading=head[:, :2], valid=valid[:, :2], agent_type=atype, shape=agents.shape,
+                     token_box=ta.token_box_features(table, jnp.broadcast_to(atype[:, None], (atype.shape[0], 2)),
+                                                     idx[:, :2]))
+  model = pol.SmartPolicy(cfg)
+  params = cw.convert_state_dict(state_dict, cfg, pol.fast_init(model, 0, mt, agents)["params"])
+
+  @jax.jit
+  def replay(p, m):
+    mf = model.apply({"params": p}, m, method=pol.SmartPolicy.encode_map)
+    out = model.apply({"params": p}, mf, hist, method=pol.SmartPolicy.forward)
+
+    def body(cache, t):
+      new = pol.step_inputs(table, atype, idx[:, t], pos[:, t], head[:, t], valid[:, t])
+      o, cache = model.apply({"params": p}, mf, cache, new, method=pol.SmartPolicy.step)
+      return cache, o.logits
+    _, later = jax.lax.scan(body, pol.cache_from_output(cfg, out, hist), jnp.arange(2, 17))
+    return jnp.concatenate([out.logits[:, 1][None], later], 0).transpose(1, 0, 2)  # [A, 16, V]
+
+  logits = np.asarray(replay(params, mt))
+  v = ref["model_roll_valid"][:, 1:-1]
+  assert len(np.unique(ref["model_roll_idx"][:, 2:])) > 100  # a real rollout, not one repeated token
+  assert_close(logits[..., ref["model_logit_columns"]][v], ref["model_roll_logits"][v], "rollout logits")
+  assert_close(np.asarray(jax.nn.logsumexp(logits, -1))[v], ref["model_roll_logsumexp"][v], "rollout logsumexp")
+  # the next pose: the chosen token's end pose placed at the current pose
+  end = np.asarray(table.traj)[np.asarray(atype)[:, None], ref["model_roll_idx"][:, 2:], -1]  # [A, 16, 3]
+  prev, h = ref["model_roll_pos"][:, 1:-1].astype(np.float64), ref["model_roll_head"][:, 1:-1].astype(np.float64)
+  c, s = np.cos(h), np.sin(h)
+  nxt = prev + np.stack([c * end[..., 0] - s * end[..., 1], s * end[..., 0] + c * end[..., 1]], -1)
+  np.testing.assert_allclose(nxt, ref["model_roll_pos"][:, 2:], atol=1e-3)
+  np.testing.assert_allclose(np.angle(np.exp(1j * (h + end[..., 2] - ref["model_roll_head"][:, 2:]))), 0.0, atol=1e-3)

@@ -171,8 +171,8 @@ def _brute_force_torch_cluster():
 def model_arrays(catk: Path, raw: dict, agent_token_file: str, map_token_file: str) -> dict:
   """CAT-K SMART-nano with `random_state_dict` weights on the scene (eval mode: no dropout, no history
   drop), with our arc map templates: its exact inputs (`model_in_*`), the map-encoder features after
-  each stage (every 8th piece), the agent node embeddings and block-0 outputs (every 4th agent) and the
-  teacher-forced logits. OTHER tracks (CAT-K type 3, which its 3-row type embedding cannot index)
+  each stage (every 8th piece), the agent node embeddings and block-0 outputs (every 4th agent), the
+  teacher-forced logits, and one closed-loop rollout (`inference`) with its per-step logits. OTHER tracks (CAT-K type 3, which its 3-row type embedding cannot index)
   enter as vehicles, as ours do."""
   import torch
   from omegaconf import OmegaConf
@@ -215,6 +215,15 @@ def model_arrays(catk: Path, raw: dict, agent_token_file: str, map_token_file: s
     pred = enc.agent_encoder(tok_agent, map_feature)
   for h in hooks:
     h.remove()
+  # One closed-loop rollout: each agent takes the token nearest its logged next box among all 2048
+  # (CAT-K's CLSFT selection with k = V, temperature 1e-5), so the chain follows the log and does not
+  # hinge on near-tied random-weight logits; the per-step logits are what the test replays.
+  from omegaconf import DictConfig
+  torch.manual_seed(0)
+  with torch.no_grad():
+    roll = enc.inference(tok_map, tok_agent, DictConfig({"criterium": "topk_prob_sampled_with_dist",
+                                                         "num_k": 2048, "temp": 1e-5}))
+  roll_logits = _np(roll["next_token_logits"])  # [N, 16, 2048]
   logits = _np(pred["next_token_logits"])  # [N, 16, 2048]
   n_agent, n_step = tok_agent["sampled_idx"].shape
   rows = np.arange(0, map_feature["pt_token"].shape[0], MAP_ROWS_EVERY)
@@ -243,7 +252,10 @@ def model_arrays(catk: Path, raw: dict, agent_token_file: str, map_token_file: s
           "model_map_feature": _np(map_feature["pt_token"])[rows],
           "model_logit_columns": LOGIT_COLUMNS, "model_logits": logits[..., LOGIT_COLUMNS],
           "model_logits_argmax": logits.argmax(-1), "model_logits_logsumexp": _logsumexp(logits),
-          "model_logits_valid": _np(pred["next_token_valid"])}
+          "model_logits_valid": _np(pred["next_token_valid"]),
+          "model_roll_idx": _np(roll["pred_idx"]), "model_roll_pos": _np(roll["pred_pos"]),
+          "model_roll_head": _np(roll["pred_head"]), "model_roll_valid": _np(roll["pred_valid"]),
+          "model_roll_logits": roll_logits[..., LOGIT_COLUMNS], "model_roll_logsumexp": _logsumexp(roll_logits)}
 
 
 def _logsumexp(x: np.ndarray) -> np.ndarray:
