@@ -6,13 +6,13 @@ CAT-K boxes and our arc map templates written as a CAT-K map token file."""
 import importlib.util
 import json
 import pickle
-from pathlib import Path
 
 import flax
 import ml_collections
 import numpy as np
 import pytest
 
+import catk_fixture
 from decompgail_jax.cli import import_catk
 from decompgail_jax.errors import UserError
 from decompgail_jax.models import catk_weights as cw
@@ -20,22 +20,14 @@ from decompgail_jax.tokens.map_templates import arc_templates
 from decompgail_jax.tokens.vocab import load_vocab, vocab_from_catk_boxes
 from decompgail_jax.train import checkpointing
 
-FIXTURE = Path(__file__).parent / "fixtures" / "catk" / "catk_parity.npz"
 SMALL = ["data.max_agents=8", "data.max_map_tokens=64"]  # scene sizes only set the init's shapes
-
-
-def _tool():
-  spec = importlib.util.spec_from_file_location("catk_fixtures", Path(__file__).parents[1] / "tools" / "catk_fixtures.py")
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod
 
 
 @pytest.fixture(scope="module")
 def catk_files(tmp_path_factory):
-  tool, root = _tool(), tmp_path_factory.mktemp("catk")
-  with np.load(FIXTURE) as z:
-    decoder, shapes = str(z["model_config"]), json.loads(str(z["model_param_shapes"]))
+  tool, root = catk_fixture.tool(), tmp_path_factory.mktemp("catk")
+  z = catk_fixture.load()
+  decoder, shapes = str(z["model_config"]), json.loads(str(z["model_param_shapes"]))
   sd = tool.random_state_dict(shapes, 0)
   np.savez(root / "sd.npz", **{import_catk.DECODER_KEY: np.str_(decoder)}, **{f"encoder.{k}": v for k, v in sd.items()})
   tokens = root / "tokens"
@@ -47,7 +39,7 @@ def catk_files(tmp_path_factory):
 
 
 def test_catk_boxes_convert_back_to_our_vocabulary():
-  tool = _tool()
+  tool = catk_fixture.tool()
   ours = load_vocab(str(tool.OUR_VOCAB))
   back = vocab_from_catk_boxes(tool.our_vocab_token_all(tool.OUR_VOCAB), arc_templates())
   np.testing.assert_allclose(back.traj[..., :2], ours.traj[..., :2], atol=2e-5)

@@ -9,9 +9,7 @@ evaluated exactly) and must give CAT-K's map features after every layer, node em
 outputs and logits within 1e-4 relative. Random-weight logits barely depend on the input, so the
 intermediate stages carry most of the evidence.
 """
-import importlib.util
 import json
-from pathlib import Path
 
 import flax
 import jax
@@ -19,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import catk_fixture
 from decompgail_jax.models import catk_weights as cw
 from decompgail_jax.models import policy as pol
 from decompgail_jax.models.agent_decoder import AgentInputs, _motion
@@ -28,15 +27,7 @@ from decompgail_jax.tokens.map import MapTokens, piece_shape, template_index
 from decompgail_jax.tokens.map_templates import arc_templates
 from decompgail_jax.tokens.vocab import load_vocab
 
-FIXTURE = Path(__file__).parent / "fixtures" / "catk" / "catk_parity.npz"
 RTOL = 1e-4
-
-
-def _tool():
-  spec = importlib.util.spec_from_file_location("catk_fixtures", Path(__file__).parents[1] / "tools" / "catk_fixtures.py")
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod
 
 
 def assert_close(actual, desired, what):
@@ -48,13 +39,12 @@ def assert_close(actual, desired, what):
 
 @pytest.fixture(scope="module")
 def ref():
-  with np.load(FIXTURE) as z:
-    return {k: z[k] for k in z.files}
+  return catk_fixture.load()
 
 
 @pytest.fixture(scope="module")
 def state_dict(ref):
-  return _tool().random_state_dict(json.loads(str(ref["model_param_shapes"])), int(ref["model_seed"]))
+  return catk_fixture.tool().random_state_dict(json.loads(str(ref["model_param_shapes"])), int(ref["model_seed"]))
 
 
 @pytest.fixture(scope="module")

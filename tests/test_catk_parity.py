@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import catk_fixture
 from decompgail_jax.data import preprocess, scenario
 from decompgail_jax.data.config import default_data_config
 from decompgail_jax.data.synthetic import generate
@@ -30,7 +31,6 @@ from decompgail_jax.tokens import agent as ta
 from decompgail_jax.tokens import config as tokcfg
 from decompgail_jax.tokens.vocab import load_vocab
 
-FIXTURE = Path(__file__).parent / "fixtures" / "catk" / "catk_parity.npz"
 POS_RTOL = 1e-4
 HEAD_ATOL = 1e-4
 # CAT-K resamples map polylines and takes each piece's heading in float32 at global coordinates: an
@@ -53,8 +53,7 @@ def assert_heading_close(actual, desired, atol=HEAD_ATOL, err_msg=""):
 
 @pytest.fixture(scope="module")
 def ref():
-  with np.load(FIXTURE) as z:
-    return {k: z[k] for k in z.files}
+  return catk_fixture.load()
 
 
 @pytest.fixture(scope="module")
