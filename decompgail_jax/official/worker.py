@@ -16,7 +16,9 @@ Two workarounds for the modern TF/numpy stack (wosac.md section 12):
     (`metrics.load_metrics_config` opens a path relative to the working directory);
  2. `converters.scenario_to_joint_scene` is replaced by a copy that hands protobuf plain Python
     lists (numpy 2's `np.bool` has no `__index__`, which the original trips over via EagerTensor).
-This script must not import JAX nor decompgail_jax (it is not installed in .venv-wosac).
+This script must not import JAX nor decompgail_jax (it is not installed in .venv-wosac); its CRC check
+is therefore its own. TensorFlow and the waymo package are imported inside the functions that use them,
+so `--help` and argument errors answer before TensorFlow's multi-second import.
 """
 from __future__ import annotations
 
