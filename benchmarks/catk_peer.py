@@ -29,12 +29,17 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def our_scene(tracks: int, tiles: int, seed: int = 0, index: int = 0):
-  """(our Scene for generate_scenario(seed, index, "val", tracks, tiles), its data config fields)."""
+  """(our Scene for generate_scenario(seed, index, "val", tracks, tiles), its data config), the agent
+  and map slots cut to the scene's own counts: padding slots cost compute in fixed-shape programs,
+  and `bin/rollout`'s agent buckets trim them likewise."""
   from decompgail_jax.data import preprocess as prep, scenario as scn
   from decompgail_jax.data.config import womd_data_config
   from decompgail_jax.data.synthetic.generate import generate_scenario
   cfg = womd_data_config()
   sc = scn.parse_scenario(generate_scenario(seed, index, "val", max_tracks=tracks, tiles=tiles))
+  scene, _ = prep.build_scene(sc, cfg, scenario_index=index)
+  cfg.max_agents = int(np.asarray(scene.agent_mask).sum())
+  cfg.max_map_tokens = int(np.asarray(scene.map_mask).sum())
   scene, _ = prep.build_scene(sc, cfg, scenario_index=index)
   return scene, cfg
 
@@ -42,7 +47,7 @@ def our_scene(tracks: int, tiles: int, seed: int = 0, index: int = 0):
 def time_ours(preset: str, scene, data_cfg, rollouts: int, train_steps: int) -> dict:
   from benchmarks import rollout as rb, train_step as tb
   from decompgail_jax.data.loader import stack_scenes
-  agents = int(np.asarray(scene.agent_valid).any(-1).sum()) if hasattr(scene, "agent_valid") else None
+  agents = int(np.asarray(scene.agent_mask).sum())
   fn, args, _ = rb.build(preset, 0, rollouts, scenes=stack_scenes([scene]))
   t0 = time.perf_counter()
   compiled = fn.trace(*args).lower().compile()
@@ -66,7 +71,7 @@ def time_ours(preset: str, scene, data_cfg, rollouts: int, train_steps: int) -> 
   for _ in range(train_steps):
     state, m = step(state, batch)
   jax.block_until_ready(m)
-  return {"agents": agents, "rollouts_s": best, "rollout_compile_s": roll_compile,
+  return {"agents": agents, "map_tokens": int(np.asarray(scene.map_mask).sum()), "rollouts_s": best, "rollout_compile_s": roll_compile,
           "train_step_s": (time.perf_counter() - t0) / train_steps, "train_step_compile_s": step_compile}
 
 
@@ -100,7 +105,8 @@ def main(argv=None) -> int:
   scene, data_cfg = our_scene(a.tracks, a.tiles)
   ours = time_ours(a.preset, scene, data_cfg, a.rollouts, a.train_steps)
   print(f"ours:  {a.rollouts} rollouts {ours['rollouts_s']:.2f} s (compile {ours['rollout_compile_s']:.0f} s), "
-        f"BC step {ours['train_step_s']:.2f} s (compile {ours['train_step_compile_s']:.0f} s)", flush=True)
+        f"BC step {ours['train_step_s']:.2f} s (compile {ours['train_step_compile_s']:.0f} s) "
+        f"({ours['agents']} agents, {ours['map_tokens']} map pieces)", flush=True)
   peer = time_catk(a.catk_python, a.catk, a.preset, scenario, a.rollouts, a.train_steps)
   print(f"CAT-K: {a.rollouts} rollouts {peer['rollouts_s']:.2f} s, training step {peer['train_step_s']:.2f} s "
         f"({peer['agents']} agents, {peer['map_tokens']} map pieces; torch {peer['torch']}, "
