@@ -41,7 +41,7 @@ class VocabTable:
 
 
 def vocab_table(vocab: Vocab) -> VocabTable:
-  templates = getattr(vocab, "map_templates", None)
+  templates = vocab.map_templates
   return VocabTable(traj=jnp.asarray(vocab.traj), boxes=jnp.asarray(vocab.boxes),
                     box_size=jnp.asarray(vocab.box_size),
                     map_templates=None if templates is None else jnp.asarray(templates, jnp.float32))
