@@ -5,6 +5,7 @@ working directory (`config_file`)."""
 from __future__ import annotations
 
 import ast
+import dataclasses
 import importlib.util
 import os
 from typing import Sequence
@@ -54,6 +55,25 @@ def load_config(spec: str, overrides: Sequence[str] = ()) -> ml_collections.Conf
   apply_overrides(cfg, overrides, source=spec)
   cfg.lock()
   return cfg
+
+
+def dataclass_from(cls, section=None, *, name: str, shared: bool = False, **overrides):
+  """`cls(...)` (a config dataclass) from a ConfigDict / dict `section`, then keyword `overrides`.
+
+  A section of its own (`shared=False`: config.model, config.disc, config.rollout) holds only `cls`'s
+  fields; any other key is a ValueError naming `name` and the key, so a misspelt field never falls back
+  to its default silently. A shared section (`config.train`, `config.gail`) also holds other settings,
+  so only `cls`'s fields are read from it. Fields the section lacks keep the dataclass defaults.
+  """
+  d = {} if section is None else dict(section.to_dict() if hasattr(section, "to_dict") else section)
+  names = {f.name for f in dataclasses.fields(cls)}
+  if shared:
+    d = {k: v for k, v in d.items() if k in names}
+  d.update(overrides)
+  extra = sorted(set(d) - names)
+  if extra:
+    raise ValueError(f"unknown {name} config fields {extra}")
+  return cls(**d)
 
 
 def _parse_value(text: str):

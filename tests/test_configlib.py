@@ -46,3 +46,29 @@ def test_a_missing_config_is_one_line_naming_the_path(tmp_path, monkeypatch, spe
   path = spec.partition(":")[0]
   assert str(e.value) == f"{path}: config file not found"
   assert "\n" not in str(e.value)
+
+
+def test_dataclass_from_own_section_rejects_unknown_fields():
+  """A section of its own holds only the dataclass's fields: a misspelt one is named, never dropped."""
+  from decompgail_jax.models.discriminator import DiscConfig
+  from decompgail_jax.models.presets import ModelConfig
+  from decompgail_jax.sim.config import RolloutConfig
+  for cls, name in ((ModelConfig, "model"), (DiscConfig, "disc"), (RolloutConfig, "rollout")):
+    with pytest.raises(ValueError, match=rf"unknown {name} config fields \['hiden_dim'\]"):
+      cls.from_config({"hiden_dim": 3})
+    assert cls.from_config({}) == cls()
+  assert RolloutConfig.from_config({"top_k": 5}, temperature=0.5) == RolloutConfig(top_k=5, temperature=0.5)
+
+
+def test_dataclass_from_shared_section_reads_only_its_fields():
+  """config.gail holds both loss configs and the loop's settings; each config reads its own fields."""
+  from decompgail_jax.rl.config import DiscLossConfig, PolicyLossConfig
+  from decompgail_jax.train.gail_config import gail_config
+  from decompgail_jax.train.optim import OptimConfig
+  g = gail_config("cache,mean_social", "decomposed").gail
+  assert DiscLossConfig.from_config(g).social_weighting == "mean"
+  assert PolicyLossConfig.from_config(g) == PolicyLossConfig()
+  o = OptimConfig.from_config(g.policy_optim, 7)
+  assert (o.learning_rate, o.schedule, o.num_updates) == (g.policy_optim.learning_rate, "constant", 7)
+  assert OptimConfig.from_config({"num_steps": 9, "batch_size": 4}).num_updates == 9
+  assert configlib.dataclass_from(OptimConfig, {"other": 1}, name="x", shared=True) == OptimConfig()

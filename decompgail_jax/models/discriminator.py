@@ -37,6 +37,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from decompgail_jax.configlib import dataclass_from
 from decompgail_jax.models.agent_decoder import AgentInputs
 from decompgail_jax.models.graph import nearest, rel_pose
 from decompgail_jax.models.layers import (FourierEmbedding, GraphAttention, MLPEmbedding, MLPLayer, emb_init,
@@ -107,12 +108,7 @@ class DiscConfig:
   @classmethod
   def from_config(cls, cfg) -> "DiscConfig":
     """From a ConfigDict / dict with (a subset of) these fields; unknown fields are an error."""
-    d = dict(cfg.to_dict() if hasattr(cfg, "to_dict") else cfg)
-    names = {f.name for f in dataclasses.fields(cls)}
-    extra = sorted(set(d) - names)
-    if extra:
-      raise ValueError(f"unknown disc config fields {extra}")
-    return cls(**d)
+    return dataclass_from(cls, cfg, name="disc")
 
 
 @flax.struct.dataclass

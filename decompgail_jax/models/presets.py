@@ -10,6 +10,7 @@ import dataclasses
 
 import ml_collections
 
+from decompgail_jax.configlib import dataclass_from
 from decompgail_jax.models.layers import check_attention, rel_pose_table
 
 MAP_TOKEN_FORMS = ("points", "templates")  # `ModelConfig.map_tokens`: the first is the default
@@ -100,9 +101,4 @@ class ModelConfig:
   @classmethod
   def from_config(cls, cfg) -> "ModelConfig":
     """From a ConfigDict / dict with (a subset of) these fields; unknown fields are an error."""
-    d = dict(cfg.to_dict() if hasattr(cfg, "to_dict") else cfg)
-    names = {f.name for f in dataclasses.fields(cls)}
-    extra = sorted(set(d) - names)
-    if extra:
-      raise ValueError(f"unknown model config fields {extra}")
-    return cls(**d)
+    return dataclass_from(cls, cfg, name="model")

@@ -3,21 +3,18 @@
 `DiscLossConfig` is what the discriminator stage reads (its loss, the rewards from its scores, GAE);
 `PolicyLossConfig` is what the policy stage reads (PPO + value + BC). Each field is a key of
 `config.gail` (train/gail_config.py's `gail_section` takes its defaults from here) and
-`from_config(g)` reads them all from that section (a missing key is a KeyError). Both are jit
+`from_config(g)` reads its own fields from that section (`configlib.dataclass_from`). Both are jit
 statics, so a stage compiles once per value of its own config.
 """
 from __future__ import annotations
 
 import dataclasses
 
+from decompgail_jax.configlib import dataclass_from
 from decompgail_jax.rl.rewards import WEIGHTINGS as SOCIAL_WEIGHTINGS
 
 INTERACTION_WEIGHTINGS = ("decay", "mean")
 PENALTIES = ("none", "wgan_gp", "r1", "r2")
-
-
-def _from_section(cls, g):
-  return cls(**{f.name: g[f.name] for f in dataclasses.fields(cls)})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,8 +46,8 @@ class DiscLossConfig:
 
   @classmethod
   def from_config(cls, g) -> "DiscLossConfig":
-    """From `config.gail` (every field must be there)."""
-    return _from_section(cls, g)
+    """From `config.gail` (a shared section: its other keys are not read)."""
+    return dataclass_from(cls, g, name="gail", shared=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,5 +62,5 @@ class PolicyLossConfig:
 
   @classmethod
   def from_config(cls, g) -> "PolicyLossConfig":
-    """From `config.gail` (every field must be there)."""
-    return _from_section(cls, g)
+    """From `config.gail` (a shared section: its other keys are not read)."""
+    return dataclass_from(cls, g, name="gail", shared=True)

@@ -25,10 +25,13 @@ import dataclasses
 import ml_collections
 
 from decompgail_jax.data.config import default_data_config, womd_data_config
+from decompgail_jax.models.discriminator import DiscConfig
 from decompgail_jax.models.presets import model_config
 from decompgail_jax.rl.config import DiscLossConfig, PolicyLossConfig
 from decompgail_jax.sim.config import rollout_config
 from decompgail_jax.tokens.config import synthetic_tokens_config
+from decompgail_jax.train.gail_spec import GailSpec
+from decompgail_jax.train.optim import OptimConfig
 
 PRESETS = ("womd", "tiny")  # size presets: applied before every other variant
 VARIANTS = PRESETS + ("no_scene", "no_interaction", "mean_interaction", "no_social", "mean_social", "wgan_gp", "r1",
@@ -39,19 +42,16 @@ EXCLUSIVE = (PRESETS, ("no_social", "mean_social"), ("wgan_gp", "r1", "r2"), ("k
 
 def optim_section(lr: float) -> ml_collections.ConfigDict:
   """An `optim.OptimConfig` section: Adam(W) with weight decay 0.01 at a constant rate (paper A)."""
-  return ml_collections.ConfigDict(dict(learning_rate=lr, schedule="constant", min_lr_ratio=1.0, warmup_steps=0,
-                                        weight_decay=0.01, b1=0.9, b2=0.999, eps=1e-8, clip_norm=0.5,
-                                        grad_accum_steps=1))
+  fields = dataclasses.asdict(OptimConfig(learning_rate=lr, schedule="constant", min_lr_ratio=1.0, warmup_steps=0))
+  del fields["num_updates"]  # gail.num_iterations
+  return ml_collections.ConfigDict(fields)
 
 
 def disc_section(hidden: int, heads: int, head_dim: int, kind: str) -> ml_collections.ConfigDict:
   """Fields of `models.discriminator.DiscConfig` (backbone "separate": the discriminator's own network)."""
-  return ml_collections.ConfigDict(dict(
-      kind=kind, backbone="separate", hidden_dim=hidden, num_heads=heads, head_dim=head_dim, num_freq_bands=64, mlp_embed_width=128,
-      # k_map_agent: caps bind for < 1 % of targets (bin/dataset_stats): 256 within 30 m on WOMD-shaped scenes.
-      mlp_width=128, num_temporal_layers=2, num_map_layers=2, num_blocks=2, time_window=6, pl2a_radius=30.0,
-      k_map_agent=256, a2a_radius=60.0, k_neighbours=0, runtime_k=False, num_agent_types=3,
-      rel_table_points=1024, temporal_max_dist=150.0))
+  # k_map_agent: caps bind for < 1 % of targets (bin/dataset_stats): 256 within 30 m on WOMD-shaped scenes.
+  return ml_collections.ConfigDict(dataclasses.asdict(DiscConfig(
+      kind=kind, backbone="separate", hidden_dim=hidden, num_heads=heads, head_dim=head_dim, k_map_agent=256)))
 
 
 def gail_section() -> ml_collections.ConfigDict:
@@ -70,7 +70,7 @@ def gail_section() -> ml_collections.ConfigDict:
       # the discriminator stage's loss, rewards (Table 2 ablations) and GAE; the policy's social PPO + BC
       **dataclasses.asdict(DiscLossConfig()), **dataclasses.asdict(PolicyLossConfig()),
       # the BC term's tokenization: SMART's noisy one (k > 1) for a policy pretrained with it (bc_nano_synthetic: 16)
-      bc_token_noise_k=1, bc_token_noise_temperature=0.2,
+      bc_token_noise_k=GailSpec.bc_noise_k, bc_token_noise_temperature=GailSpec.bc_noise_temperature,
       policy_optim=optim_section(5e-5), disc_optim=optim_section(1e-4),
   ))
 

@@ -58,8 +58,9 @@ class GailSpec:
                  policy_optim=optim.OptimConfig.from_config(g.policy_optim, int(g.num_iterations)),
                  disc_optim=optim.OptimConfig.from_config(g.disc_optim, int(g.num_iterations)),
                  heading_threshold=float(config.tokens.heading_threshold),
-                 bc_noise_k=int(g.get("bc_token_noise_k", 1)),
-                 bc_noise_temperature=float(g.get("bc_token_noise_temperature", 0.2)))
+                 # absent from the configs of runs older than the noisy BC term
+                 bc_noise_k=int(g.get("bc_token_noise_k", cls.bc_noise_k)),
+                 bc_noise_temperature=float(g.get("bc_token_noise_temperature", cls.bc_noise_temperature)))
     except (ValueError, TypeError) as e:
       raise UserError(f"config: {e}") from None
 

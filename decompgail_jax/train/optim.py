@@ -10,6 +10,8 @@ import dataclasses
 import ml_collections
 import optax
 
+from decompgail_jax.configlib import dataclass_from
+
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
@@ -29,12 +31,12 @@ class OptimConfig:
   @classmethod
   def from_config(cls, cfg: ml_collections.ConfigDict, num_updates: int | None = None) -> "OptimConfig":
     """Reads the fields present in `cfg` (a train / optimizer config section)."""
-    kw = {f.name: cfg[f.name] for f in dataclasses.fields(cls) if f.name in cfg}
-    if "num_updates" not in kw and "num_steps" in cfg:
-      kw["num_updates"] = cfg.num_steps
+    kw = {}
+    if "num_updates" not in cfg and "num_steps" in cfg:
+      kw["num_updates"] = cfg["num_steps"]
     if num_updates is not None:
       kw["num_updates"] = num_updates
-    return cls(**kw)
+    return dataclass_from(cls, cfg, name="optimizer", shared=True, **kw)
 
 
 def make_schedule(c: OptimConfig) -> optax.Schedule:
