@@ -45,15 +45,9 @@ def default_train_config() -> ml_collections.ConfigDict:
       train_max_agents=32,      # CAT-K train_max_num: agents in the loss per training scene
       seed=817,
       global_batch=8,           # scenes per optimizer update, over all devices and micro steps
-      grad_accum_steps=1,       # micro steps per update (optax.MultiSteps)
-      num_steps=1000,           # optimizer updates
-      learning_rate=5e-4,
-      min_lr_ratio=0.01,        # cosine decays to learning_rate * min_lr_ratio
-      warmup_steps=0,
-      schedule="cosine",
-      weight_decay=0.01,
-      b1=0.9, b2=0.999, eps=1e-8,
-      clip_norm=0.5,            # global-norm clipping (CAT-K 0.5; 1.0 also common); <= 0 disables
+      num_steps=optim.OptimConfig.num_updates,  # optimizer updates
+      # the optimizer's fields (optim.OptimConfig: AdamW, cosine schedule, clipping, accumulation)
+      **{k: v for k, v in dataclasses.asdict(optim.OptimConfig()).items() if k != "num_updates"},
       label_smoothing=0.1,
       topk=5,                   # topk_accuracy: target among the k highest logits
       log_every=50,

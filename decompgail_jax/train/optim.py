@@ -17,15 +17,15 @@ from decompgail_jax.configlib import dataclass_from
 class OptimConfig:
   """AdamW settings. `num_updates` counts optimizer updates (not micro steps)."""
   learning_rate: float = 5e-4
-  min_lr_ratio: float = 0.01
+  min_lr_ratio: float = 0.01      # cosine decays to learning_rate * min_lr_ratio
   warmup_steps: int = 0
   num_updates: int = 1000
   weight_decay: float = 0.01
   b1: float = 0.9
   b2: float = 0.999
   eps: float = 1e-8
-  clip_norm: float = 0.5          # <= 0 disables clipping
-  grad_accum_steps: int = 1
+  clip_norm: float = 0.5          # global-norm clipping (CAT-K 0.5); <= 0 disables it
+  grad_accum_steps: int = 1       # micro steps per update (optax.MultiSteps)
   schedule: str = "cosine"        # "cosine" or "constant"
 
   @classmethod
