@@ -34,20 +34,39 @@ def test_womd_scene_sizes_and_fill():
     Fill(edge_points=0)
 
 
-@pytest.mark.slow  # compiles 8 programs (the three GAIL stages and two BC steps among them): minutes on 2 busy cores
+# The per-edge sections are the same builders with model.attention="per_edge" (whose equality with
+# the associative form tests/test_models_attention.py checks): the smoke run leaves them out, so it
+# compiles 6 programs, not 8; their ratio in the summary is tested below on a hand-made record.
+CORE = ("bc", "rollout", "metrics", "gail")
+
+
+@pytest.mark.slow  # compiles 6 programs (the three GAIL stages and the BC step among them): minutes on 2 busy cores
 def test_smoke_run_writes_every_section(tmp_path, capsys):
   # a generous budget: on a loaded machine the smoke sizes must still run every section uncut
-  assert accelerator.main(["--smoke", "--out", str(tmp_path), "--budget-s", "3600"]) == 0
+  assert accelerator.main(["--smoke", "--out", str(tmp_path), "--budget-s", "3600", "--only", ",".join(CORE)]) == 0
   lines = capsys.readouterr().out.strip().splitlines()
   assert lines[-1].startswith("summary=")
   summary = json.loads(lines[-1][len("summary="):])
   rec = json.loads((tmp_path / "accelerator.json").read_text())
   assert rec["errors"] == {} and rec["cuts"] == [] and rec["summary"] == summary
-  assert set(rec["sections"]) == set(accelerator.SECTIONS)
+  assert set(rec["sections"]) == set(CORE)
   for name, r in rec["sections"].items():
     assert r["compile_s"] and all(v > 0 for v in r["compile_s"].values()), name
   assert rec["sections"]["gail"]["compile_s"].keys() == {"collect", "disc", "policy"}
-  for k in ("bc_scenes_per_s", "rollout_scenes_per_s", "metrics_per_scene_s", "gail_iteration_s", "split_880_min",
-            "rollout_per_edge_vs_associative", "bc_per_edge_vs_associative"):
+  for k in ("bc_scenes_per_s", "rollout_scenes_per_s", "metrics_per_scene_s", "gail_iteration_s", "split_880_min"):
     assert summary[k] > 0, k
+  assert "bc_per_edge_vs_associative" not in summary  # its section did not run
   assert rec["sections"]["metrics"]["scenes"] == accelerator.SMOKE.metrics_scenes
+
+
+def test_summary_compares_the_attention_forms_at_equal_sizes():
+  class Rep:
+    data = dict(device={"device_kind": "cpu", "platform": "cpu"}, smoke=True, cuts=[], errors={}, total_s=9.0,
+                sections=dict(bc=dict(bc_batch=4, run_s=2.0, scenes_per_s=2.0), bc_per_edge=dict(bc_batch=4, run_s=1.0),
+                              rollout=dict(rollout_batch=8, run_s=4.0, scenes_per_s=2.0),
+                              rollout_per_edge=dict(rollout_batch=4, run_s=1.0),  # halved after an OOM: not comparable
+                              metrics=dict(per_scene_s=0.5)))
+  s = accelerator.summarize(Rep(), None)
+  assert s["bc_per_edge_vs_associative"] == 0.5 and "rollout_per_edge_vs_associative" not in s
+  assert s["split_880_min"] == round(accelerator.SPLIT_SCENES * (1 / 2.0 + 0.5) / 60.0, 4)
+  assert s["bc_batch"] == 4 and s["cuts"] == 0 and s["errors"] == []
