@@ -1,6 +1,7 @@
 """The study of issue 21 (bin/study): from the shipped BC, DecompGAIL, PS-GAIL (5) and PS-GAIL (all)
-over 3 seeds and the Table 2 ablations over 1, each fine-tuned `gail_iterations` iterations and
-evaluated on the same 32 validation scenes x 32 rollouts as BC and the baselines.
+over 3 seeds and the Table 2 ablations over 1, each fine-tuned `gail_iterations` iterations, CAT-K's
+closed-loop SFT (`clsft_steps` updates) and DecompGAIL fine-tuned from it (the paper's setting) over
+3 seeds, all evaluated on the same 32 validation scenes x 32 rollouts as BC and the baselines.
 
   bin/study                         # runs what is not done yet, one run at a time (hours; resumable)
   bin/study --commit                # ... and commits each finished run's results under docs/study/
@@ -45,7 +46,8 @@ def get_config(arg=None):
   c.fast_compile = False
   # Fine-tunes. methods: name -> config spec; seeds per method.
   main = {"DecompGAIL": "configs/decompgail.py", "PS-GAIL (5)": "configs/ps_gail.py:k5",
-          "PS-GAIL (all)": "configs/ps_gail.py:all"}
+          "PS-GAIL (all)": "configs/ps_gail.py:all", "CAT-K CLSFT": "configs/clsft.py",
+          "DecompGAIL (CLSFT init)": "configs/decompgail.py"}
   ablations = {"w/o scene": "configs/decompgail.py:no_scene", "w/o interaction": "configs/decompgail.py:no_interaction",
                "mean interaction": "configs/decompgail.py:mean_interaction",
                "w/o social": "configs/decompgail.py:no_social", "mean social": "configs/decompgail.py:mean_social"}
@@ -54,6 +56,14 @@ def get_config(arg=None):
   c.ablations = list(ablations)
   c.main_seeds = [0, 1, 2]
   c.ablation_seeds = [0]
+  # CAT-K's closed-loop SFT runs as bin/train_clsft (a BC-trainer run: no discriminator curves); 150
+  # updates of batch 4 (docs/study/diagnosis.md: updates 100 and 150 scored alike).
+  c.clsft_methods = ["CAT-K CLSFT"]
+  c.clsft_steps = 150
+  c.clsft_eval_every = 50
+  c.clsft_overrides = []
+  # A method that starts from another method's final policy (same seed) instead of the shipped BC.
+  c.init_from = ml_collections.ConfigDict({"DecompGAIL (CLSFT init)": "CAT-K CLSFT"})
   c.gail_batch = 4
   c.gail_iterations = 100          # 20 discriminator warm-up iterations, then 80 that train the policy too
   c.gail_eval_every = 10           # the curves: meta-metric and collisions during fine-tuning
@@ -91,12 +101,16 @@ def get_config(arg=None):
     c.rollout_batch = 1
     c.rollout_threads = 1
     c.fast_compile = True
-    c.methods = ml_collections.ConfigDict({"DecompGAIL": main["DecompGAIL"], "PS-GAIL (5)": main["PS-GAIL (5)"],
-                                           "w/o social": ablations["w/o social"]})
+    c.methods = ml_collections.ConfigDict({m: {**main, **ablations}[m] for m in (
+        "DecompGAIL", "PS-GAIL (5)", "CAT-K CLSFT", "DecompGAIL (CLSFT init)", "w/o social")})
     c.main_methods = ["DecompGAIL", "PS-GAIL (5)"]
     c.ablations = ["w/o social"]
     c.main_seeds = [0, 1]
     c.gail_batch = 2
+    c.clsft_steps = 2
+    c.clsft_eval_every = 2
+    c.clsft_overrides = ["train.global_batch=2", "train.eval_max_batches=1", "train.tensorboard=False",
+                         "train.fast_compile=True", "train.progress=False"]
     c.gail_iterations = 2
     c.gail_eval_every = 1
     c.gail_eval_scenes = 1

@@ -22,14 +22,53 @@ def _cfg(*overrides):
 
 def test_plan_main_seeds_first_then_ablations():
   runs = runner.plan(_cfg())
-  assert len(runs) == 3 * 3 + 5
-  assert [(r.method, r.seed) for r in runs[:4]] == [("DecompGAIL", 0), ("PS-GAIL (5)", 0), ("PS-GAIL (all)", 0),
+  assert len(runs) == 3 * 5 + 5
+  assert [(r.method, r.seed) for r in runs[:6]] == [("DecompGAIL", 0), ("PS-GAIL (5)", 0), ("PS-GAIL (all)", 0),
+                                                    ("CAT-K CLSFT", 0), ("DecompGAIL (CLSFT init)", 0),
                                                     ("DecompGAIL", 1)]
-  assert all(not r.ablation for r in runs[:9]) and all(r.ablation for r in runs[9:])
+  assert all(not r.ablation for r in runs[:15]) and all(r.ablation for r in runs[15:])
   assert len({r.slug for r in runs}) == len(runs)
-  assert runs[9].spec == "configs/decompgail.py:no_scene" and runs[9].slug == "w_o_scene_seed0"
+  assert runs[15].spec == "configs/decompgail.py:no_scene" and runs[15].slug == "w_o_scene_seed0"
+  assert runs[4].slug == "decompgail_clsft_init_seed0" and runs[3].slug == "cat_k_clsft_seed0"
   with pytest.raises(UserError, match="not in methods"):
     runner.plan(_cfg("main_methods=['DecompGAIL', 'GAIL']"))
+  with pytest.raises(UserError, match=r"\['CLSFT'\] in clsft_methods / init_from but not in methods"):
+    runner.plan(_cfg("clsft_methods=['CLSFT']"))
+
+
+def test_clsft_runs_train_the_bc_policy_and_feed_decompgail(monkeypatch):
+  """CAT-K CLSFT is a BC-trainer run from the shipped BC; DecompGAIL (CLSFT init) fine-tunes the same
+  seed's CLSFT policy at its last checkpoint, training (or resuming) that run first."""
+  calls = []
+  monkeypatch.setattr(runner.pl, "train_clsft", lambda c, m, spec, seed, init: (
+      calls.append(("clsft", m, spec, seed, init)) or (f"work/{m}/{seed}", "clsft params")))
+  monkeypatch.setattr(runner.pl, "train_gail", lambda c, m, spec, seed, init, extra=(): (
+      calls.append(("gail", m, spec, seed, init, list(extra))) or (f"work/{m}/{seed}", "gail params")))
+  study = object.__new__(runner.Study)
+  study.cfg, study.bc_dir = _cfg(), "assets/bc"
+  assert study.train("CAT-K CLSFT", 1) == ("work/CAT-K CLSFT/1", "clsft params")
+  assert study.train("DecompGAIL (CLSFT init)", 2) == ("work/DecompGAIL (CLSFT init)/2", "gail params")
+  assert study.train("PS-GAIL (5)", 0)[1] == "gail params"
+  assert calls == [("clsft", "CAT-K CLSFT", "configs/clsft.py", 1, "assets/bc"),
+                   ("clsft", "CAT-K CLSFT", "configs/clsft.py", 2, "assets/bc"),
+                   ("gail", "DecompGAIL (CLSFT init)", "configs/decompgail.py", 2, "work/CAT-K CLSFT/2",
+                    ["gail.init_step=latest"]),
+                   ("gail", "PS-GAIL (5)", "configs/ps_gail.py:k5", 0, "assets/bc", [])]
+
+
+@pytest.mark.parametrize("variant", ["", ":smoke"])
+def test_clsft_config_restores_the_study_bc_and_fine_tunes_it(variant):
+  """The CLSFT run's model and data sizes are the BC's (its params restore), its own settings the study's."""
+  from decompgail_jax.demo import pipeline as pl
+  from decompgail_jax.models.presets import ModelConfig
+  cfg = _cfg() if not variant else load_config(os.path.join(ROOT, "configs/study.py") + variant)
+  c, b = pl.clsft_config(cfg, cfg.methods["CAT-K CLSFT"], 3, "some/bc"), pl.bc_config(cfg)
+  assert ModelConfig.from_config(c.model) == ModelConfig.from_config(b.model)
+  assert {k: c.data[k] for k in ("max_agents", "max_map_tokens")} == {k: b.data[k] for k in ("max_agents", "max_map_tokens")}
+  assert c.tokens.to_dict() == b.tokens.to_dict()
+  t = c.train
+  assert (t.num_steps, t.seed, t.init_checkpoint, t.closed_loop_k) == (int(cfg.clsft_steps), 3, "some/bc", 32)
+  assert t.train_cache.startswith(str(cfg.cache_root)) and t.checkpoint_every <= t.num_steps
 
 
 def _ev(meta, coll=0.7, minade=2.0):
@@ -71,6 +110,9 @@ def _write_results(out, methods):
       dump(os.path.join(d, "run.json"), {"method": method, "seed": seed})
       with open(os.path.join(d, "metrics.jsonl"), "w") as f:
         for it in range(1, 11):
+          if method == "CAT-K CLSFT":  # a BC-trainer log: no discriminator, no closed-loop curve
+            f.write(json.dumps({"step": it, "loss": 2.0, "val_loss": 2.1}) + "\n")
+            continue
           rec = {"step": it, "disc/policy_score_mean": 0.4, "disc/policy_score_std": 0.1 if method == "DecompGAIL" else 0.3}
           if it % 5 == 0:
             rec.update({"eval/realism_meta_metric": meta - 0.01 / it, "eval/metametric": meta - 0.01 / it,
@@ -105,6 +147,18 @@ def test_report_tables_claims_and_figures(tmp_path):
     with open(p, "rb") as f:
       assert f.read(8) == b"\x89PNG\r\n\x1a\n"
   assert {os.path.basename(p) for p in paths[1:]} == {"curves.png", "stability.png"}
+  # CAT-K's closed-loop SFT: a row and claims, no curves; DecompGAIL from it is judged against it
+  ck = str(tmp_path / "clsft")
+  _write_results(ck, {"DecompGAIL": {0: 0.80, 1: 0.81}, "CAT-K CLSFT": {0: 0.73, 1: 0.735},
+                      "DecompGAIL (CLSFT init)": {0: 0.76, 1: 0.80}})
+  text = open(report.write_report(ck, _cfg(f"out_dir={ck}"), total_runs=20)[0]).read()
+  rows = parse_markdown_table(text)
+  assert rows["CAT-K CLSFT (2 seeds)"][0] == "0.7325 ± 0.0025"
+  assert "CAT-K's closed-loop SFT (`bin/train_clsft`" in text and "150 updates" in text
+  claims = text[text.index("## What the numbers support"):]
+  assert "supported" in line("DecompGAIL above CAT-K CLSFT (paper Q1)") and "above DecompGAIL (CLSFT" not in claims
+  ft = next(l for l in claims.splitlines() if "DecompGAIL (CLSFT init) above CAT-K CLSFT" in l)
+  assert ft.split(": ")[1] == "supported" and "gap +0.0475, margin 0.0400" in ft  # 2 x std(0.76, 0.80)
   x, mu, sd = report._mean_curve([l for _, _, l in report.load_results(out)["runs"]["DecompGAIL"]],
                                  "eval/realism_meta_metric")
   np.testing.assert_allclose(x, [5, 10])

@@ -249,6 +249,8 @@ def compile_ahead(cfg: ml_collections.ConfigDict, bc_cfg: ml_collections.ConfigD
   bg.submit("policy rollouts", lambda: precompile_policy_rollouts(bc_cfg, int(cfg.num_rollouts), int(cfg.rollout_batch),
                                                                   bool(cfg.fast_compile), int(cfg.top_k)))
   for name, spec in cfg.methods.items():
+    if name in cfg.get("clsft_methods", ()):
+      continue  # a BC-trainer run (bin/train_clsft): no GAIL stages
     bg.submit(f"fine-tune {name}", lambda spec=spec: gail.precompile(gail_config(cfg, spec, seed), workers=1))
   return bg
 
@@ -294,7 +296,7 @@ def train_bc(cfg: ml_collections.ConfigDict) -> str:
   return workdir
 
 
-def gail_config(cfg: ml_collections.ConfigDict, spec: str, seed: int):
+def gail_config(cfg: ml_collections.ConfigDict, spec: str, seed: int, extra: Sequence[str] = ()):
   path, _, variant = spec.partition(":")
   return load_config(f"{path}:{cfg.cache_root}{',' + variant if variant else ''}",
                      list(cfg.data_overrides) + list(cfg.model_overrides) + [
@@ -303,18 +305,42 @@ def gail_config(cfg: ml_collections.ConfigDict, spec: str, seed: int):
       f"gail.eval_batch={min(int(cfg.rollout_batch), int(cfg.gail_eval_scenes))}",
       f"gail.eval_threads={int(cfg.rollout_threads)}",
       f"gail.eval_num_scenes={int(cfg.gail_eval_scenes)}", f"gail.seed={int(seed)}",
-      f"disc.runtime_k={bool(cfg.disc_runtime_k)}"] + list(cfg.gail_overrides))
+      f"disc.runtime_k={bool(cfg.disc_runtime_k)}"] + list(cfg.gail_overrides) + list(extra))
 
 
-def train_gail(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, bc_workdir: str):
-  """Fine-tunes (or resumes) one method and seed; returns (workdir, the final policy params)."""
+def train_gail(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, bc_workdir: str,
+               extra: Sequence[str] = ()):
+  """Fine-tunes (or resumes) one method and seed from `bc_workdir`'s policy; `extra`: overrides after
+  the config's. Returns (workdir, the final policy params)."""
   workdir = os.path.join(cfg.workdir, run_slug(name), f"seed{seed}")
   t0 = time.time()
-  res = gail.train_and_evaluate(gail_config(cfg, spec, seed), workdir, init=bc_workdir, desc=f"{name} seed {seed}")
+  res = gail.train_and_evaluate(gail_config(cfg, spec, seed, extra), workdir, init=bc_workdir,
+                                desc=f"{name} seed {seed}")
   if res.stopped_by is not None:
     raise UserError(f"{workdir}: fine-tuning was stopped by signal {res.stopped_by} (checkpoint saved); rerun the same command to resume")
   log(f"{name} seed {seed}: {res.iteration} iterations ({time.time() - t0:.0f} s) -> {workdir}")
   return workdir, res.state.policy_params
+
+
+def clsft_config(cfg: ml_collections.ConfigDict, spec: str, seed: int, init: str):
+  """CAT-K's closed-loop SFT (configs/clsft.py on the study's caches) of the policy in `init`."""
+  steps = int(cfg.clsft_steps)
+  return load_config(f"{spec.partition(':')[0]}:{cfg.cache_root}", list(cfg.data_overrides) + list(cfg.model_overrides) + [
+      f"train.num_steps={steps}", f"train.eval_every={int(cfg.clsft_eval_every)}",
+      f"train.checkpoint_every={max(1, min(int(cfg.clsft_eval_every), steps))}", f"train.seed={int(seed)}",
+      f"train.init_checkpoint={init}"] + list(cfg.clsft_overrides))
+
+
+def train_clsft(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, bc_workdir: str):
+  """Closed-loop SFT (or its resume) of one seed from `bc_workdir`'s policy (a BC-trainer run, as
+  bin/train_clsft); returns (workdir, the final params)."""
+  workdir = os.path.join(cfg.workdir, run_slug(name), f"seed{seed}")
+  t0 = time.time()
+  res = bc.train_and_evaluate(clsft_config(cfg, spec, seed, bc_workdir), workdir)
+  if res.stopped_by is not None:
+    raise UserError(f"{workdir}: closed-loop SFT was stopped by signal {res.stopped_by} (checkpoint saved); rerun the same command to resume")
+  log(f"{name} seed {seed}: {res.update} updates ({time.time() - t0:.0f} s) -> {workdir}")
+  return workdir, res.state.params
 
 
 def run_slug(name: str) -> str:

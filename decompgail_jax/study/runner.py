@@ -41,6 +41,9 @@ def plan(cfg: ml_collections.ConfigDict) -> list[Run]:
   unknown = [m for m in list(cfg.main_methods) + list(cfg.ablations) if m not in cfg.methods]
   if unknown:
     raise UserError(f"study config: {unknown} in main_methods / ablations but not in methods")
+  named = list(cfg.get("clsft_methods", [])) + [m for pair in cfg.get("init_from", {}).items() for m in pair]
+  if unknown := [m for m in named if m not in cfg.methods]:
+    raise UserError(f"study config: {unknown} in clsft_methods / init_from but not in methods")
   seeds = [int(s) for s in cfg.main_seeds]
   if not seeds:
     raise UserError("study config: main_seeds is empty")
@@ -146,27 +149,46 @@ class Study:
                                    os.path.join(workdir, "scores.npz"), {"iterations": int(c.gail_iterations)})
     return list(pl.render_score_figures(npz, self.paths["val"], os.path.join(c.out_dir, "figures")).values())
 
+  def train(self, method: str, seed: int) -> tuple[str, object]:
+    """(workdir, final params) of one method's run, trained or resumed: CAT-K's closed-loop SFT for the
+    `clsft_methods`, else a GAIL fine-tune; from the shipped BC, or for an `init_from` method from the
+    last checkpoint of its source's run with the same seed (trained first if its workdir is gone)."""
+    c = self.cfg
+    spec, init, extra = c.methods[method], self.bc_dir, []
+    if method in c.get("init_from", {}):
+      source = c.init_from[method]
+      if source in c.get("init_from", {}):
+        raise UserError(f"study config: init_from chains {method!r} -> {source!r} -> ...: one level only")
+      init, _ = self.train(source, seed)
+      extra = ["gail.init_step=latest"]  # the source's final policy, the one its row evaluates
+    if method in c.get("clsft_methods", ()):
+      return pl.train_clsft(c, method, spec, seed, init)
+    return pl.train_gail(c, method, spec, seed, init, extra)
+
   def fine_tune(self, run: Run, argv: list[str]) -> list[str]:
     """Trains (or resumes) and evaluates one run; writes OUT/runs/<slug>/ (and, for the first DecompGAIL
     run, the reward figures); returns what it wrote."""
     c = self.cfg
     t0 = time.time()
-    workdir, params = pl.train_gail(c, run.method, run.spec, run.seed, self.bc_dir)
+    workdir, params = self.train(run.method, run.seed)
     train_s = time.time() - t0
+    clsft = run.method in c.get("clsft_methods", ())
     out = run_dir(c, run.slug)
     os.makedirs(out, exist_ok=True)
     shutil.copyfile(os.path.join(workdir, "metrics.jsonl"), os.path.join(out, "metrics.jsonl.tmp"))
     os.replace(os.path.join(out, "metrics.jsonl.tmp"), os.path.join(out, "metrics.jsonl"))
     t1 = time.time()
     self.evaluate_policy(params, os.path.join(out, "eval.json"), int(c.eval_seeds[0]),
-                         {"run": run.slug, "iterations": int(c.gail_iterations)})
+                         {"run": run.slug, "iterations": int(c.clsft_steps if clsft else c.gail_iterations)})
     written = [out]
     if run.method == "DecompGAIL" and run.seed == int(c.main_seeds[0]) and int(c.figure_scenes) > 0:
       written += self.figures(workdir)
     pl._write_json(os.path.join(out, "run.json"), {
         "method": run.method, "seed": run.seed, "spec": run.spec, "ablation": run.ablation,
-        "iterations": int(c.gail_iterations), "gail_batch": int(c.gail_batch), "overrides": list(c.gail_overrides),
-        "bc_init": str(c.bc_init), "train_s": round(train_s, 1), "eval_s": round(time.time() - t1, 1),
+        **({"updates": int(c.clsft_steps), "overrides": list(c.clsft_overrides)} if clsft else
+           {"iterations": int(c.gail_iterations), "gail_batch": int(c.gail_batch), "overrides": list(c.gail_overrides)}),
+        "bc_init": str(c.bc_init), "init_from": str(c.get("init_from", {}).get(run.method, "bc")),
+        "train_s": round(train_s, 1), "eval_s": round(time.time() - t1, 1),
         "code_commit": code_commit(), "command": " ".join(["bin/study", *argv]), "workdir": workdir})
     return written
 
