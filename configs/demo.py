@@ -118,9 +118,12 @@ def get_config(arg=None):
     c.bc_eval = False
     c.bc_overrides = ["train.tensorboard=False", "train.fast_compile=True"]
     c.gail_batch = 2
-    c.gail_overrides = ["gail.fast_compile=True", "gail.progress=False", "gail.tensorboard=False",
-                        "rollout.num_rollouts=1", "disc.num_temporal_layers=1", "disc.num_map_layers=1",
-                        "disc.num_blocks=1"]
+    # the recipe at test sizes, as configs/study.py:smoke's: the two smoke runs' fine-tunes compile the
+    # same programs (the test suite's XLA cache then compiles them once)
+    c.gail_overrides = c.gail_overrides + [
+        "gail.disc_warmup_iterations=1", "gail.fast_compile=True", "gail.progress=False", "gail.tensorboard=False",
+        "rollout.num_rollouts=1", "eval_rollout.num_rollouts=2", "disc.num_temporal_layers=1", "disc.num_map_layers=1",
+        "disc.num_blocks=1"]
     c.gail_iterations = 2
     c.gail_eval_every = 0  # saves a rollout and a metrics compile (~40 s); Figure 3's right panel stays empty
     c.gail_eval_scenes = 2

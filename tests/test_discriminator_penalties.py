@@ -6,6 +6,7 @@ positive, part of the loss, R1 blind to the policy samples and R2 to the expert'
 content of padded agents / invalid steps and to extra padding, and moved by a valid row's input.
 (The unmasked formulas are checked by finite differences in tests/test_rl_losses.py.)"""
 import dataclasses
+import functools
 import math
 
 import jax
@@ -132,11 +133,17 @@ def _pad_agents(tree, n: int, axis: int, fill: float = 5.0):
   return jax.tree.map(pad, tree)
 
 
+@functools.lru_cache(maxsize=None)
+def _setup():
+  """The tiny policy's scene and its map features (the same for every `_data`; built once)."""
+  s = tiny_setup(num_agents=6, num_real_agents=5, num_map=24)
+  return s, s.model.apply(s.params, s.map_tokens, method=SmartPolicy.encode_map)
+
+
 def _data(shift: float = 0.0, expert_shift: float = 0.0, extra_agents: int = 0, edit=None):
   """One scene, one rollout; agent 5 is padding and agent 1 is invalid at steps 6..9 (both samples).
   edit(expert, policy) -> (expert, policy): AgentInputs [A, T] / [1, A, T] changes before masking."""
-  s = tiny_setup(num_agents=6, num_real_agents=5, num_map=24)
-  mf = s.model.apply(s.params, s.map_tokens, method=SmartPolicy.encode_map)
+  s, mf = _setup()
   gap = jnp.zeros_like(s.agents.valid).at[1, 6:10].set(True)
   exp = s.agents.replace(pos=s.agents.pos + expert_shift, valid=s.agents.valid & ~gap)
   pol = jax.tree.map(lambda a: a[None], exp.replace(pos=s.agents.pos + 1.0 + shift, heading=s.agents.heading + 0.2))

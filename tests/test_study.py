@@ -159,6 +159,11 @@ def test_report_tables_claims_and_figures(tmp_path):
   assert "supported" in line("DecompGAIL above CAT-K CLSFT (paper Q1)") and "above DecompGAIL (CLSFT" not in claims
   ft = next(l for l in claims.splitlines() if "DecompGAIL (CLSFT init) above CAT-K CLSFT" in l)
   assert ft.split(": ")[1] == "supported" and "gap +0.0475, margin 0.0400" in ft  # 2 x std(0.76, 0.80)
+  # CLSFT alone (its runs land first): a row, and no curves or stability figure to draw
+  only = str(tmp_path / "only")
+  _write_results(only, {"CAT-K CLSFT": {0: 0.73}})
+  paths = report.write_report(only, _cfg(f"out_dir={only}"), total_runs=20)
+  assert len(paths) == 1 and "CAT-K CLSFT (1 seed)" in parse_markdown_table(open(paths[0]).read())
   x, mu, sd = report._mean_curve([l for _, _, l in report.load_results(out)["runs"]["DecompGAIL"]],
                                  "eval/realism_meta_metric")
   np.testing.assert_allclose(x, [5, 10])

@@ -115,6 +115,11 @@ def claims(res: dict, main: Sequence[str], ablations: Sequence[str], init_from: 
   return "\n".join(out) + "\n"
 
 
+def _logged(method_runs: Sequence, key: str) -> bool:
+  """Whether any of a method's run logs holds `key`."""
+  return any(key in r for _, _, log in method_runs for r in log)
+
+
 def _mean_curve(logs: Sequence[Sequence[dict]], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """(steps, mean, std over logs) of `key` at the steps every log has."""
   series = [figures.series(log, key) for log in logs]
@@ -151,7 +156,7 @@ def stability_figure(runs: Mapping[str, list], main: Sequence[str], path: str) -
   """Figure 3 with each main method's seeds averaged (mean score, mean within-batch std, mean meta-metric)."""
   logs = {}
   for m in main:
-    if m not in runs or not any("disc/policy_score_std" in r for _, _, log in runs[m] for r in log):
+    if m not in runs or not _logged(runs[m], "disc/policy_score_std"):
       continue  # not a GAIL run (CAT-K's closed-loop SFT has no discriminator)
     recs = {}
     for key in ("disc/policy_score_mean", "disc/policy_score_std", "eval/metametric"):
@@ -207,12 +212,14 @@ def write_report(out_dir: str, cfg, total_runs: int) -> list[str]:
   out += notes + [""] if notes else []
   if len(n2) > 1:
     out += ["## Ablations (paper Table 2 layout)", "", tables.markdown_table(n2, r2), ""]
-  if runs:
-    written.append(curves_figure(runs, os.path.join(fig_dir, "curves.png")))
+  # GAIL runs only: CAT-K's closed-loop SFT logs neither closed-loop curves nor a discriminator
+  gail_runs = {m: v for m, v in runs.items() if _logged(v, "eval/realism_meta_metric")}
+  if gail_runs:
+    written.append(curves_figure(gail_runs, os.path.join(fig_dir, "curves.png")))
     out += ["## Realism and collisions during fine-tuning", "",
             f"On the first {int(cfg.gail_eval_scenes)} validation scenes every {int(cfg.gail_eval_every)} iterations "
             "(mean ± std over seeds).", "", "![curves](figures/curves.png)", ""]
-    if any(m in runs for m in main):
+    if any(m in runs and _logged(runs[m], "disc/policy_score_std") for m in main):
       written.append(stability_figure(runs, main, os.path.join(fig_dir, "stability.png")))
       out += ["## Training stability (paper Figure 3 layout)", "",
               "Left: the discriminator's mean score on policy samples with its within-batch std (seeds averaged); "
