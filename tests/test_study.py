@@ -56,6 +56,30 @@ def test_clsft_runs_train_the_bc_policy_and_feed_decompgail(monkeypatch):
                    ("gail", "PS-GAIL (5)", "configs/ps_gail.py:k5", 0, "assets/bc", [])]
 
 
+def test_an_interrupted_run_resumes_first(tmp_path, monkeypatch):
+  """run_all: unfinished runs in plan order, except that one with checkpoints (interrupted) goes first."""
+  cfg = _cfg(f"workdir={tmp_path / 'work'}", f"out_dir={tmp_path / 'docs'}", "ablations=[]", "main_seeds=[0, 1]")
+  from decompgail_jax.demo import pipeline as pl
+  os.makedirs(os.path.join(pl.run_workdir(cfg, "PS-GAIL (5)", 1), "checkpoints"))
+  os.makedirs(os.path.join(runner.run_dir(cfg, "decompgail_seed0")))
+  open(os.path.join(runner.run_dir(cfg, "decompgail_seed0"), "run.json"), "w").close()  # done
+  order = []
+
+  class FakeStudy:
+    def __init__(self, cfg):
+      pass
+
+    def baselines(self):
+      pass
+
+    def fine_tune(self, run, argv):
+      order.append((run.method, run.seed))
+      return []
+  monkeypatch.setattr(runner, "Study", FakeStudy)
+  runner.run_all(cfg, [], max_runs=3)
+  assert order == [("PS-GAIL (5)", 1), ("PS-GAIL (5)", 0), ("PS-GAIL (all)", 0)]
+
+
 @pytest.mark.parametrize("variant", ["", ":smoke"])
 def test_clsft_config_restores_the_study_bc_and_fine_tunes_it(variant):
   """The CLSFT run's model and data sizes are the BC's (its params restore), its own settings the study's."""

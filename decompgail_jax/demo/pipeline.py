@@ -312,7 +312,7 @@ def train_gail(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, 
                extra: Sequence[str] = ()):
   """Fine-tunes (or resumes) one method and seed from `bc_workdir`'s policy; `extra`: overrides after
   the config's. Returns (workdir, the final policy params)."""
-  workdir = os.path.join(cfg.workdir, run_slug(name), f"seed{seed}")
+  workdir = run_workdir(cfg, name, seed)
   t0 = time.time()
   res = gail.train_and_evaluate(gail_config(cfg, spec, seed, extra), workdir, init=bc_workdir,
                                 desc=f"{name} seed {seed}")
@@ -334,13 +334,18 @@ def clsft_config(cfg: ml_collections.ConfigDict, spec: str, seed: int, init: str
 def train_clsft(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int, bc_workdir: str):
   """Closed-loop SFT (or its resume) of one seed from `bc_workdir`'s policy (a BC-trainer run, as
   bin/train_clsft); returns (workdir, the final params)."""
-  workdir = os.path.join(cfg.workdir, run_slug(name), f"seed{seed}")
+  workdir = run_workdir(cfg, name, seed)
   t0 = time.time()
   res = bc.train_and_evaluate(clsft_config(cfg, spec, seed, bc_workdir), workdir)
   if res.stopped_by is not None:
     raise UserError(f"{workdir}: closed-loop SFT was stopped by signal {res.stopped_by} (checkpoint saved); rerun the same command to resume")
   log(f"{name} seed {seed}: {res.update} updates ({time.time() - t0:.0f} s) -> {workdir}")
   return workdir, res.state.params
+
+
+def run_workdir(cfg: ml_collections.ConfigDict, name: str, seed: int) -> str:
+  """Where one method's seed trains (checkpoints, full logs): WORKDIR/<slug>/seed<k>."""
+  return os.path.join(cfg.workdir, run_slug(name), f"seed{seed}")
 
 
 def run_slug(name: str) -> str:

@@ -1,7 +1,8 @@
 """bin/study's runs: the plan, one fine-tune and its evaluation at a time, and what each finished run leaves.
 
   plan(cfg)            -> [Run]: every (method, seed) of configs/study.py, in the order they run
-  run_all(cfg, ...)    runs the plan's unfinished runs (each resumable: bin/train_gail underneath)
+  run_all(cfg, ...)    runs the plan's unfinished runs, an interrupted one first (each resumes from its
+                       checkpoints: bin/train_gail or bin/train_clsft underneath)
 
 A finished run leaves OUT/runs/<slug>/ (committed): metrics.jsonl (the fine-tune's log: discriminator
 scores every iteration, the meta-metric and collisions every `gail_eval_every`), eval.json (32
@@ -198,6 +199,8 @@ def run_all(cfg: ml_collections.ConfigDict, argv: list[str], commit: bool = Fals
   """Runs the unfinished runs of the plan in order (at most `max_runs`; < 0: all); after each one
   `after_run(paths written)` (the report) and, with `commit`, a git commit of those paths."""
   todo = [r for r in plan(cfg) if not is_done(cfg, r)]
+  # an interrupted run (its checkpoints exist) resumes before any new one starts
+  todo.sort(key=lambda r: not os.path.isdir(os.path.join(pl.run_workdir(cfg, r.method, r.seed), "checkpoints")))
   pl.log(f"study: {len(plan(cfg)) - len(todo)} of {len(plan(cfg))} runs done; {len(todo)} to go")
   if not todo:
     return []
