@@ -30,8 +30,9 @@ def main(argv) -> int:
   cfg = load_config(a.config, a.overrides)
   runs = runner.plan(cfg)
   if a.plan:
-    for r in runs:
-      print(f"{'done' if runner.is_done(cfg, r) else 'todo'}  {r.method:18s} seed {r.seed}  {r.spec}")
+    for r in runs:  # "part": interrupted (checkpoints, no results yet): it runs first
+      state = "done" if runner.is_done(cfg, r) else "part" if runner.interrupted(cfg, r) else "todo"
+      print(f"{state}  {r.method:23s} seed {r.seed}  {r.spec}")
     return 0
   write = lambda _paths=None: report.write_report(cfg.out_dir, cfg, len(runs))
   if a.report_only:

@@ -61,6 +61,11 @@ def is_done(cfg, run: Run) -> bool:
   return os.path.isfile(os.path.join(run_dir(cfg, run.slug), "run.json"))
 
 
+def interrupted(cfg, run: Run) -> bool:
+  """Started and not finished: its workdir has checkpoints (run_all resumes it first)."""
+  return not is_done(cfg, run) and os.path.isdir(os.path.join(pl.run_workdir(cfg, run.method, run.seed), "checkpoints"))
+
+
 def git_commit(cfg, paths: list[str], message: str) -> None:
   """`git add` + `git commit` of `paths` (the repository holding out_dir); a failure is one line."""
   root = subprocess.run(["git", "-C", os.path.abspath(cfg.out_dir), "rev-parse", "--show-toplevel"],
@@ -200,7 +205,7 @@ def run_all(cfg: ml_collections.ConfigDict, argv: list[str], commit: bool = Fals
   `after_run(paths written)` (the report) and, with `commit`, a git commit of those paths."""
   todo = [r for r in plan(cfg) if not is_done(cfg, r)]
   # an interrupted run (its checkpoints exist) resumes before any new one starts
-  todo.sort(key=lambda r: not os.path.isdir(os.path.join(pl.run_workdir(cfg, r.method, r.seed), "checkpoints")))
+  todo.sort(key=lambda r: not interrupted(cfg, r))
   pl.log(f"study: {len(plan(cfg)) - len(todo)} of {len(plan(cfg))} runs done; {len(todo)} to go")
   if not todo:
     return []
