@@ -193,5 +193,6 @@ def test_second_run_reuses_every_stage(demo):
   for name in EVALS:
     assert f"{name}.json: reused" in log
   assert "decompgail_scores.npz: reused" in log and "BC nano: 2 updates, already done" in log
+  assert " in compile-ahead" not in log  # a finished demo compiles nothing ahead (pipeline.compile_ahead)
   assert os.stat(demo["run"] / "report.md").st_mtime_ns > demo["report_mtime"]
   assert parse_markdown_table(demo["report"]) == parse_markdown_table(demo["first"][demo["first"].index("## Realism"):])

@@ -246,13 +246,27 @@ def compile_ahead(cfg: ml_collections.ConfigDict, bc_cfg: ml_collections.ConfigD
   fine-tune's three stages (shared stages compile once; the figures reuse DecompGAIL's). It pays where
   cores would idle while the study runs one program at a time, not on 2 cores (configs/demo.py)."""
   bg = Background(workers=workers)
-  bg.submit("policy rollouts", lambda: precompile_policy_rollouts(bc_cfg, int(cfg.num_rollouts), int(cfg.rollout_batch),
-                                                                  bool(cfg.fast_compile), int(cfg.top_k)))
-  for name, spec in cfg.methods.items():
-    if name in cfg.get("clsft_methods", ()):
-      continue  # a BC-trainer run (bin/train_clsft): no GAIL stages
+  # A rerun of a finished demo needs none of them: skip what is done (an unsubmitted job's wait is free).
+  methods = {n: s for n, s in cfg.methods.items() if n not in cfg.get("clsft_methods", ())}  # CLSFT: no GAIL stages
+  todo = {n: s for n, s in methods.items() if not _finished(run_workdir(cfg, n, seed), int(cfg.gail_iterations))}
+  evals = ["bc"] + [f"{run_slug(n)}_seed{seed}" for n in methods]
+  if todo or not all(os.path.isfile(os.path.join(cfg.workdir, "eval", f"{e}.json")) for e in evals):
+    bg.submit("policy rollouts", lambda: precompile_policy_rollouts(bc_cfg, int(cfg.num_rollouts), int(cfg.rollout_batch),
+                                                                    bool(cfg.fast_compile), int(cfg.top_k)))
+  for name, spec in todo.items():
     bg.submit(f"fine-tune {name}", lambda spec=spec: gail.precompile(gail_config(cfg, spec, seed), workers=1))
   return bg
+
+
+def _finished(workdir: str, iterations: int) -> bool:
+  """Whether a fine-tune's workdir holds its final checkpoint (a rerun trains nothing)."""
+  if not os.path.isdir(os.path.join(workdir, "checkpoints")):
+    return False
+  ck = checkpointing.Checkpointer(workdir, read_only=True)
+  try:
+    return (ck.latest_step() or 0) >= iterations
+  finally:
+    ck.close()
 
 
 # -- training -----------------------------------------------------------------------------------------
