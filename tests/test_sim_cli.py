@@ -85,9 +85,10 @@ def test_rollout_cli_threads_same_output(tmp_path):
   for threads in (1, 2):
     outs[threads] = tmp_path / f"t{threads}.npz"
     assert cli.main(["--config", str(tmp_path / "cfg.py"), "--random-init", "--scenarios",
-                     str(tmp_path / "val.tfrecord-*"), "--num-rollouts", "2", "--output", str(outs[threads]),
+                     str(tmp_path / "val.tfrecord-*"), "--num-rollouts", "1", "--output", str(outs[threads]),
                      "--no-progress", "--agent-buckets", "32,64", "--fast-compile", "--threads", str(threads),
-                     "--set", "model.num_agent_layers=1"]) == 0
+                     # small: two batches of 8 scenes (the fake device count) run at XLA level 0
+                     "--set", "model.num_agent_layers=1", "data.max_map_tokens=64"]) == 0
   a, b = load_rollouts_npz(str(outs[1])), load_rollouts_npz(str(outs[2]))
   assert list(a["scenario_id"]) == list(b["scenario_id"]) == [parse_scenario(r).scenario_id for r in recs]
   for k in ("x", "y", "z", "heading", "object_id"):
