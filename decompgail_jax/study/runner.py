@@ -220,5 +220,7 @@ def run_all(cfg: ml_collections.ConfigDict, argv: list[str], commit: bool = Fals
     done.append(run)
     written += after_run(written) if after_run is not None else []
     if commit:
-      git_commit(cfg, written, f"study: {run.method} seed {run.seed} ({int(cfg.gail_iterations)} iterations) finished")
+      length = (f"{int(cfg.clsft_steps)} updates" if run.method in cfg.get("clsft_methods", ())
+                else f"{int(cfg.gail_iterations)} iterations")
+      git_commit(cfg, written, f"study: {run.method} seed {run.seed} ({length}) finished")
   return done
