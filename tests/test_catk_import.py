@@ -6,6 +6,7 @@ CAT-K boxes and our arc map templates written as a CAT-K map token file."""
 import importlib.util
 import json
 import pickle
+import sys
 
 import flax
 import ml_collections
@@ -100,6 +101,27 @@ def test_import_errors_are_one_line(catk_files, tmp_path, capsys):
     import_catk.run(train_gail.main, ["--config", "configs/decompgail.py", "--workdir", str(tmp_path / "g"),
                                       "--model-from-init"])
   assert "--model-from-init needs --init" in capsys.readouterr().err
-  if importlib.util.find_spec("torch") is None:
-    (tmp_path / "a.ckpt").write_bytes(b"\0")
-    fails(["--checkpoint", str(tmp_path / "a.ckpt"), *argv], "needs torch")
+  # A Lightning .ckpt is read by CAT-K's environment (tools/catk_ckpt_to_npz.py), never by this one.
+  (tmp_path / "a.ckpt").write_bytes(b"\0")
+  fails(["--checkpoint", str(tmp_path / "a.ckpt"), *argv], "a.ckpt: a CAT-K Lightning checkpoint is read by CAT-K's own "
+        "environment (torch): pass --catk-python")
+  fails(["--checkpoint", str(tmp_path / "a.ckpt"), "--catk-python", str(tmp_path / "nope"), *argv],
+        f"--catk-python {tmp_path / 'nope'}: cannot run it")
+  if importlib.util.find_spec("torch") is None:  # the tool's own one-line error comes through
+    fails(["--checkpoint", str(tmp_path / "a.ckpt"), "--catk-python", sys.executable, *argv],
+          "catk_ckpt_to_npz.py under " + sys.executable + " failed: catk_ckpt_to_npz: error: " + str(tmp_path / "a.ckpt")
+          + ": reading a CAT-K Lightning checkpoint needs torch")
+
+
+def test_the_converter_tool_output_is_read_with_its_step_and_token_file(catk_files, tmp_path):
+  """The .npz tools/catk_ckpt_to_npz.py writes (what a .ckpt becomes): its step and agent token file."""
+  root, _, _ = catk_files
+  with np.load(root / "sd.npz") as z:
+    arrays = dict(z)
+  np.savez(tmp_path / "conv.npz", **arrays, __agent_token_file__=np.str_("agent_vocab_555_s2.pkl"),
+           __step__=np.int64(4321))
+  sd, decoder, agent_file, step = import_catk.read_catk_checkpoint(str(tmp_path / "conv.npz"))
+  assert (agent_file, step) == ("agent_vocab_555_s2.pkl", 4321)
+  assert set(sd) == set(arrays) - {import_catk.DECODER_KEY} and all(k.startswith("encoder.") for k in sd)
+  assert decoder == json.loads(str(arrays[import_catk.DECODER_KEY]))
+  assert import_catk.read_catk_checkpoint(str(root / "sd.npz"))[2:] == (None, 0)  # a hand-made .npz: neither

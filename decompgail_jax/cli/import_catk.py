@@ -1,10 +1,11 @@
 """bin/import_catk: a CAT-K SMART checkpoint -> an Orbax workdir that our commands take as their own.
 
-  bin/import_catk --checkpoint epoch_63.ckpt --catk-tokens CATK/src/smart/tokens --workdir runs/catk_bc
+  bin/import_catk --checkpoint epoch_63.ckpt --catk-python CATK_VENV/bin/python --catk-tokens CATK/src/smart/tokens --workdir runs/catk_bc
 
---checkpoint: CAT-K's Lightning `.ckpt` (SMART nano / mini / tiny, BC or CLSFT; reading it needs torch
-and omegaconf, the `catk` extra), or an `.npz` of the same state dict (tensor names as keys, the decoder
-config as JSON under "__decoder_config__"). --catk-tokens: the folder with CAT-K's token files (read at
+--checkpoint: CAT-K's Lightning `.ckpt` (SMART nano / mini / tiny, BC or CLSFT), read by CAT-K's own
+environment (--catk-python CATK_VENV/bin/python runs tools/catk_ckpt_to_npz.py there: this one has no
+torch), or the `.npz` that tool writes (tensor names as keys, the decoder config as JSON under
+"__decoder_config__"). --catk-tokens: the folder with CAT-K's token files (read at
 run time, never copied into this repository): the agent vocabulary named by the checkpoint's config
 (else --agent-tokens) and the map templates (--map-tokens). Writes WORKDIR/vocab_catk.npz (agent
 tokens and map templates, our format) and WORKDIR/checkpoints/STEP (state {"params"}, the run config:
@@ -27,48 +28,51 @@ VOCAB_FILE = "vocab_catk.npz"
 DECODER_KEY = "__decoder_config__"
 
 
-def _plain(x):
-  """OmegaConf containers (a Lightning checkpoint's hyper-parameters) as plain dicts."""
+# CAT-K's environment converts a Lightning .ckpt (torch, omegaconf); the project's never imports torch.
+CKPT_TOOL = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "tools",
+                         "catk_ckpt_to_npz.py")
+
+
+def ckpt_to_npz(path: str, catk_python: str | None, out: str) -> None:
+  """Converts a Lightning .ckpt with `catk_python` (CAT-K's interpreter) running CKPT_TOOL."""
+  import subprocess
+
+  from decompgail_jax.errors import UserError
+  if not catk_python:
+    raise UserError(f"{path}: a CAT-K Lightning checkpoint is read by CAT-K's own environment (torch): pass "
+                    f"--catk-python CATK_VENV/bin/python, or convert it there with {CKPT_TOOL} CKPT OUT.npz")
   try:
-    from omegaconf import DictConfig, ListConfig, OmegaConf
-    if isinstance(x, (DictConfig, ListConfig)):
-      return OmegaConf.to_container(x, resolve=True)
-  except ImportError:
-    pass
-  return x
+    r = subprocess.run([catk_python, CKPT_TOOL, path, out], capture_output=True, text=True)
+  except OSError as e:
+    raise UserError(f"--catk-python {catk_python}: cannot run it ({e.strerror})") from None
+  if r.returncode:
+    last = (r.stderr.strip().splitlines() or [f"exit status {r.returncode}"])[-1]
+    raise UserError(f"{path}: {os.path.basename(CKPT_TOOL)} under {catk_python} failed: {last}")
 
 
-def read_catk_checkpoint(path: str) -> tuple[dict, dict, str | None, int]:
-  """(state dict {name: np.ndarray}, decoder config, agent token file named by it or None, step)."""
+def read_catk_checkpoint(path: str, catk_python: str | None = None) -> tuple[dict, dict, str | None, int]:
+  """(state dict {name: np.ndarray}, decoder config, agent token file named by it or None, step) of an
+  .npz state dict, or of a Lightning .ckpt converted to one by `catk_python` (`ckpt_to_npz`)."""
+  import tempfile
+
   import numpy as np
 
   from decompgail_jax.errors import UserError
   if not os.path.isfile(path):
     raise FileNotFoundError(f"{path}: checkpoint not found")
-  if path.endswith(".npz"):
-    with np.load(path, allow_pickle=False) as z:
-      if DECODER_KEY not in z.files:
-        raise UserError(f"{path}: field {DECODER_KEY!r} missing (the decoder config as JSON)")
-      decoder = json.loads(str(z[DECODER_KEY]))
-      sd = {k: z[k] for k in z.files if k != DECODER_KEY}
-    return sd, decoder, None, 0
-  try:
-    import torch
-  except ImportError:
-    raise UserError(f"{path}: reading a CAT-K Lightning checkpoint needs torch "
-                    "(pip install -e '.[catk]'), or pass an .npz of its state dict") from None
-  try:
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)  # Lightning pickles its hyper-parameters
-  except Exception as e:
-    raise UserError(f"{path}: not a readable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
-  if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
-    raise UserError(f"{path}: field 'state_dict' missing (not a Lightning checkpoint)")
-  model_cfg = _plain((ckpt.get("hyper_parameters") or {}).get("model_config") or {})
-  if "decoder" not in model_cfg:
-    raise UserError(f"{path}: field 'hyper_parameters.model_config.decoder' missing")
-  sd = {k: v.detach().cpu().float().numpy() for k, v in ckpt["state_dict"].items() if k.startswith("encoder.")}
-  agent_file = (model_cfg.get("token_processor") or {}).get("agent_token_file")
-  return sd, dict(model_cfg["decoder"]), agent_file, int(ckpt.get("global_step", 0))
+  if not path.endswith(".npz"):
+    with tempfile.TemporaryDirectory() as d:
+      ckpt_to_npz(path, catk_python, os.path.join(d, "sd.npz"))
+      return read_catk_checkpoint(os.path.join(d, "sd.npz"))
+  meta = (DECODER_KEY, "__agent_token_file__", "__step__")
+  with np.load(path, allow_pickle=False) as z:
+    if DECODER_KEY not in z.files:
+      raise UserError(f"{path}: field {DECODER_KEY!r} missing (the decoder config as JSON)")
+    decoder = json.loads(str(z[DECODER_KEY]))
+    agent_file = str(z["__agent_token_file__"]) if "__agent_token_file__" in z.files else ""
+    step = int(z["__step__"]) if "__step__" in z.files else 0
+    sd = {k: z[k] for k in z.files if k not in meta}
+  return sd, decoder, agent_file or None, step
 
 
 def read_token_files(folder: str, agent_file: str, map_file: str):
@@ -92,7 +96,8 @@ def read_token_files(folder: str, agent_file: str, map_file: str):
 
 
 def import_checkpoint(checkpoint: str, tokens_dir: str, workdir: str, config_spec: str = DEFAULT_CONFIG,
-                      agent_tokens: str | None = None, map_tokens: str = MAP_TOKENS, overrides=()) -> dict:
+                      agent_tokens: str | None = None, map_tokens: str = MAP_TOKENS, overrides=(),
+                      catk_python: str | None = None) -> dict:
   """Converts and writes the workdir; returns a summary {step, params, vocab_hash, model, ignored}."""
   import jax
   import jax.numpy as jnp
@@ -107,7 +112,7 @@ def import_checkpoint(checkpoint: str, tokens_dir: str, workdir: str, config_spe
   from decompgail_jax.tokens.vocab import save_vocab
   from decompgail_jax.train import checkpointing
 
-  sd, decoder, named_agent_file, step = read_catk_checkpoint(checkpoint)
+  sd, decoder, named_agent_file, step = read_catk_checkpoint(checkpoint, catk_python)
   vocab = read_token_files(tokens_dir, agent_tokens or named_agent_file or AGENT_TOKENS, map_tokens)
   try:
     mcfg = cw.catk_model_config({**decoder, "n_token_agent": vocab.size})
@@ -140,7 +145,8 @@ def import_checkpoint(checkpoint: str, tokens_dir: str, workdir: str, config_spe
 
 def main(argv) -> int:
   p = make_parser("import_catk", __doc__.splitlines()[0])
-  p.add_argument("--checkpoint", required=True, help="CAT-K Lightning .ckpt (needs torch) or .npz state dict")
+  p.add_argument("--checkpoint", required=True, help="CAT-K Lightning .ckpt (read with --catk-python) or .npz state dict")
+  p.add_argument("--catk-python", default=None, help="CAT-K's python (torch): converts a .ckpt with tools/catk_ckpt_to_npz.py")
   p.add_argument("--catk-tokens", required=True, help="folder with CAT-K's token files (CATK/src/smart/tokens)")
   p.add_argument("--workdir", required=True, help="output run directory")
   p.add_argument("--config", default=DEFAULT_CONFIG, help=f"base run config (data, tokens, train); default {DEFAULT_CONFIG}")
@@ -149,7 +155,7 @@ def main(argv) -> int:
   p.add_argument("overrides", nargs="*", help="overrides of --config fields key=value (e.g. data.max_agents=128)")
   a = p.parse_args(argv)
   out = import_checkpoint(a.checkpoint, a.catk_tokens, a.workdir, a.config, a.agent_tokens, a.map_tokens,
-                          a.overrides)
+                          a.overrides, a.catk_python)
   print(f"{a.workdir}: step {out['step']}, {out['params']:,} parameters, vocabulary {out['vocab_hash']} "
         f"(hidden {out['hidden_dim']}, {out['agent_layers']} agent blocks)")
   return 0

@@ -3,8 +3,8 @@
   cfg = catk_model_config(decoder_config)             # CAT-K's model_config.decoder -> ModelConfig
   params = convert_state_dict(state_dict, cfg, fresh)  # {name: np.ndarray} -> our "params" tree
 
-The state dict is plain numpy (reading a Lightning `.ckpt` needs torch; `cli/import_catk.py` does
-that). Names may carry Lightning's "encoder." prefix. Strict both ways: a CAT-K tensor with no home
+The state dict is plain numpy (a Lightning `.ckpt` is read in CAT-K's own environment by
+`tools/catk_ckpt_to_npz.py`, which `bin/import_catk --catk-python` runs). Names may carry Lightning's "encoder." prefix. Strict both ways: a CAT-K tensor with no home
 or one of ours left unfilled is an error naming it, and so is a shape that does not match. Our value
 head has no CAT-K counterpart and keeps `fresh`'s values.
 """
