@@ -247,7 +247,7 @@ def compile_ahead(cfg: ml_collections.ConfigDict, bc_cfg: ml_collections.ConfigD
   cores would idle while the study runs one program at a time, not on 2 cores (configs/demo.py)."""
   bg = Background(workers=workers)
   # A rerun of a finished demo needs none of them: skip what is done (an unsubmitted job's wait is free).
-  methods = {n: s for n, s in cfg.methods.items() if n not in cfg.get("clsft_methods", ())}  # CLSFT: no GAIL stages
+  methods = {n: s for n, s in cfg.methods.items() if not is_clsft(cfg, n)}  # CLSFT: no GAIL stages
   todo = {n: s for n, s in methods.items() if not _finished(run_workdir(cfg, n, seed), int(cfg.gail_iterations))}
   evals = ["bc"] + [f"{run_slug(n)}_seed{seed}" for n in methods]
   if todo or not all(os.path.isfile(os.path.join(cfg.workdir, "eval", f"{e}.json")) for e in evals):
@@ -355,6 +355,11 @@ def train_clsft(cfg: ml_collections.ConfigDict, name: str, spec: str, seed: int,
     raise UserError(f"{workdir}: closed-loop SFT was stopped by signal {res.stopped_by} (checkpoint saved); rerun the same command to resume")
   log(f"{name} seed {seed}: {res.update} updates ({time.time() - t0:.0f} s) -> {workdir}")
   return workdir, res.state.params
+
+
+def is_clsft(cfg: ml_collections.ConfigDict, name: str) -> bool:
+  """Whether method `name` is CAT-K's closed-loop SFT (`clsft_methods`: a BC-trainer run), not a GAIL fine-tune."""
+  return name in cfg.get("clsft_methods", ())
 
 
 def run_workdir(cfg: ml_collections.ConfigDict, name: str, seed: int) -> str:

@@ -167,7 +167,7 @@ class Study:
         raise UserError(f"study config: init_from chains {method!r} -> {source!r} -> ...: one level only")
       init, _ = self.train(source, seed)
       extra = ["gail.init_step=latest"]  # the source's final policy, the one its row evaluates
-    if method in c.get("clsft_methods", ()):
+    if pl.is_clsft(c, method):
       return pl.train_clsft(c, method, spec, seed, init)
     return pl.train_gail(c, method, spec, seed, init, extra)
 
@@ -178,7 +178,7 @@ class Study:
     t0 = time.time()
     workdir, params = self.train(run.method, run.seed)
     train_s = time.time() - t0
-    clsft = run.method in c.get("clsft_methods", ())
+    clsft = pl.is_clsft(c, run.method)
     out = run_dir(c, run.slug)
     os.makedirs(out, exist_ok=True)
     shutil.copyfile(os.path.join(workdir, "metrics.jsonl"), os.path.join(out, "metrics.jsonl.tmp"))
@@ -220,7 +220,7 @@ def run_all(cfg: ml_collections.ConfigDict, argv: list[str], commit: bool = Fals
     done.append(run)
     written += after_run(written) if after_run is not None else []
     if commit:
-      length = (f"{int(cfg.clsft_steps)} updates" if run.method in cfg.get("clsft_methods", ())
+      length = (f"{int(cfg.clsft_steps)} updates" if pl.is_clsft(cfg, run.method)
                 else f"{int(cfg.gail_iterations)} iterations")
       git_commit(cfg, written, f"study: {run.method} seed {run.seed} ({length}) finished")
   return done
