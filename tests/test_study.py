@@ -78,6 +78,12 @@ def test_an_interrupted_run_resumes_first(tmp_path, monkeypatch):
   monkeypatch.setattr(runner, "Study", FakeStudy)
   runner.run_all(cfg, [], max_runs=3)
   assert order == [("PS-GAIL (5)", 1), ("PS-GAIL (5)", 0), ("PS-GAIL (all)", 0)]
+  # --only: that method's unfinished runs, seed by seed
+  order.clear()
+  runner.run_all(cfg, [], only=["CAT-K CLSFT"])
+  assert order == [("CAT-K CLSFT", 0), ("CAT-K CLSFT", 1)]
+  with pytest.raises(UserError, match=r"--only \['CLSFT'\]: not a method of the plan"):
+    runner.run_all(cfg, [], only=["CLSFT"])
 
 
 @pytest.mark.parametrize("variant", ["", ":smoke"])

@@ -1,6 +1,6 @@
 """bin/study: DecompGAIL, PS-GAIL (5 / all) over seeds and the Table 2 ablations, from the shipped BC.
 
-  bin/study [--commit] [--max-runs N] [--config configs/study.py[:smoke]] [key=value ...]
+  bin/study [--commit] [--max-runs N] [--only METHOD ...] [--config configs/study.py[:smoke]] [key=value ...]
   bin/study --report-only        # docs/study/README.md and its figures from the committed results
   bin/study --plan               # the runs in order, and which are done
 
@@ -20,6 +20,8 @@ def main(argv) -> int:
   p.add_argument("--config", default="configs/study.py", help="the study config file")
   p.add_argument("--commit", action="store_true", help="git-commit each finished run's results and the report")
   p.add_argument("--max-runs", type=int, default=-1, help="stop after this many fine-tunes (default: all)")
+  p.add_argument("--only", action="append", default=[], metavar="METHOD",
+                 help="train only this method's unfinished runs (repeatable); the plan and report stay whole")
   p.add_argument("--report-only", action="store_true", help="rewrite the report from the results; train nothing")
   p.add_argument("--plan", action="store_true", help="print the runs in order with their state; train nothing")
   p.add_argument("overrides", nargs="*", help="config overrides key=value")
@@ -39,7 +41,7 @@ def main(argv) -> int:
     paths = write()
     print(f"study: report {paths[0]}", file=sys.stderr)
     return 0
-  runner.run_all(cfg, list(argv), commit=a.commit, max_runs=a.max_runs, after_run=write)
+  runner.run_all(cfg, list(argv), commit=a.commit, max_runs=a.max_runs, after_run=write, only=a.only)
   paths = write()
   if a.commit:
     runner.git_commit(cfg, paths, "study: report")

@@ -17,7 +17,7 @@ import os
 import shutil
 import subprocess
 import time
-from typing import Callable
+from typing import Callable, Sequence
 
 import ml_collections
 
@@ -200,10 +200,13 @@ class Study:
 
 
 def run_all(cfg: ml_collections.ConfigDict, argv: list[str], commit: bool = False, max_runs: int = -1,
-            after_run: Callable[[list[str]], None] | None = None) -> list[Run]:
-  """Runs the unfinished runs of the plan in order (at most `max_runs`; < 0: all); after each one
-  `after_run(paths written)` (the report) and, with `commit`, a git commit of those paths."""
-  todo = [r for r in plan(cfg) if not is_done(cfg, r)]
+            after_run: Callable[[list[str]], None] | None = None, only: Sequence[str] = ()) -> list[Run]:
+  """Runs the unfinished runs of the plan in order (at most `max_runs`; < 0: all; with `only`, just
+  those methods' runs, the plan and its report unchanged); after each one `after_run(paths written)`
+  (the report) and, with `commit`, a git commit of those paths."""
+  if unknown := [m for m in only if m not in {r.method for r in plan(cfg)}]:
+    raise UserError(f"study: --only {unknown}: not a method of the plan (choose from {sorted({r.method for r in plan(cfg)})})")
+  todo = [r for r in plan(cfg) if not is_done(cfg, r) and (not only or r.method in only)]
   # an interrupted run (its checkpoints exist) resumes before any new one starts
   todo.sort(key=lambda r: not interrupted(cfg, r))
   pl.log(f"study: {len(plan(cfg)) - len(todo)} of {len(plan(cfg))} runs done; {len(todo)} to go")
