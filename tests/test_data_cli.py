@@ -57,3 +57,15 @@ def test_preprocess_prints_a_summary(tmp_path):
   assert "map pieces/scene: mean 26.0, max 26" in r.stdout
   with open(tmp_path / "out" / "manifest.json") as f:
     assert json.load(f)["scenario_ids"] == ["x", "", "y"]
+
+
+def test_preprocess_takes_a_training_config_and_uses_its_data_section(tmp_path):
+  """configs/bc_shipped.py's own preprocessing commands: the cache gets its data sizes (32 agents)."""
+  (tmp_path / "in").mkdir()
+  tfrecord.write_tfrecord(tmp_path / "in" / "a", [dp.make_scenario("x")])
+  r = _bin("preprocess", "--input", tmp_path / "in", "--output", tmp_path / "out", "--workers", 1,
+           "--config", os.path.join(ROOT, "configs", "bc_shipped.py"))
+  assert r.returncode == 0, r.stderr
+  with open(tmp_path / "out" / "manifest.json") as f:
+    cfg = json.load(f)["config"]
+  assert (cfg["max_agents"], cfg["max_map_tokens"]) == (32, 512) and "model" not in cfg

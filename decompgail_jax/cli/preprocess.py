@@ -37,7 +37,8 @@ def main(argv) -> int:
   p.add_argument("--output", required=True, help="cache folder (created)")
   p.add_argument("--workers", type=int, default=max(1, min(8, os.cpu_count() or 1)), help="processes")
   p.add_argument("--split", default="training", help="training, validation or testing (recorded in the manifest)")
-  p.add_argument("--config", default=None, help="data config file[:arg] (default: the built-in defaults)")
+  p.add_argument("--config", default=None,
+                 help="data config file[:arg], or a training config (its data section); default: the built-in defaults")
   p.add_argument("--quiet", action="store_true", help="no progress bar")
   args = p.parse_args(argv)
   if args.split not in SPLITS:
@@ -51,6 +52,8 @@ def main(argv) -> int:
   if args.config:
     from decompgail_jax.configlib import load_config
     cfg = load_config(args.config)
+    if "data" in cfg:  # a training config (configs/bc_shipped.py): the scenes as its model sees them
+      cfg = cfg.data
   else:
     cfg = default_data_config()
   inp = args.input
