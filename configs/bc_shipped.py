@@ -12,6 +12,13 @@ stage 1), which taught the policy to recover from its own drift (closed-loop met
   bin/train_bc --config configs/bc_shipped.py:data/cache_bc --workdir runs/bc_shipped                 # 84 min here
   bin/train_bc --config configs/bc_shipped.py:data/cache_bc,noise --workdir runs/bc_noise            # 57 min here
 
+Stage `wide` (`:ROOT,wide`; not yet shipped, docs/bc_recipe.md): 600 more noisy updates from the
+shipped policy with the agent-agent graph widened to 60 m, K 32 (the mini / tiny radius). SMART-nano's
+20 m hides a moving vehicle's leader (the synthetic drivers keep 21-58 m at > 8 m/s), and most of
+the shipped policy's collisions are rear-ends whose leader was outside it 2-3 s before.
+
+  bin/train_bc --config configs/bc_shipped.py:data/cache_bc,wide --workdir runs/bc_wide              # 50 min here
+
 The validation split is the demo's (seed 0, 32 scenes); the training split's first 400 scenes are
 the demo's training split. Checkpoints every 200 updates are all kept (the learning curve's
 closed-loop points are evaluated from them).
@@ -29,8 +36,8 @@ from decompgail_jax.train.bc import default_train_config
 def get_config(arg=None):
   root, _, stage = (arg or "").partition(",")
   root = root or "data/cache_bc"
-  if stage not in ("", "noise"):
-    raise ValueError(f"unknown bc_shipped stage {stage!r} (choose from noise)")
+  if stage not in ("", "noise", "wide"):
+    raise ValueError(f"unknown bc_shipped stage {stage!r} (choose from noise, wide)")
   c = ml_collections.ConfigDict()
   c.data = default_data_config()
   c.tokens = synthetic_tokens_config()
@@ -45,4 +52,9 @@ def get_config(arg=None):
   if stage == "noise":
     c.train.update(dict(init_checkpoint="runs/bc_shipped", init_step=1200, token_noise_k=16, token_noise_temperature=0.2,
                         num_steps=800, learning_rate=5e-4, warmup_steps=50))
+  if stage == "wide":
+    # the parameter tree does not depend on radii or K, so the narrow policy warm-starts the wide one
+    c.model.update(dict(a2a_radius=60.0, k_agent_agent=32))
+    c.train.update(dict(init_checkpoint="bc_nano_synthetic", init_step=800, token_noise_k=16, token_noise_temperature=0.2,
+                        num_steps=600, learning_rate=5e-4, warmup_steps=50, checkpoint_every=100, eval_every=100))
   return c
