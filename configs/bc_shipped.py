@@ -17,7 +17,7 @@ shipped policy with the agent-agent graph widened to 60 m, K 32 (the mini / tiny
 20 m hides a moving vehicle's leader (the synthetic drivers keep 21-58 m at > 8 m/s), and most of
 the shipped policy's collisions are rear-ends whose leader was outside it 2-3 s before.
 
-  bin/train_bc --config configs/bc_shipped.py:data/cache_bc,wide --workdir runs/bc_wide              # 50 min here
+  bin/train_bc --config configs/bc_shipped.py:data/cache_bc,wide --workdir runs/bc_wide              # 60 min here
 
 The validation split is the demo's (seed 0, 32 scenes); the training split's first 400 scenes are
 the demo's training split. Checkpoints every 200 updates are all kept (the learning curve's

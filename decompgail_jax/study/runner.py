@@ -204,12 +204,15 @@ def run_all(cfg: ml_collections.ConfigDict, argv: list[str], commit: bool = Fals
   """Runs the unfinished runs of the plan in order (at most `max_runs`; < 0: all; with `only`, just
   those methods' runs, the plan and its report unchanged); after each one `after_run(paths written)`
   (the report) and, with `commit`, a git commit of those paths."""
-  if unknown := [m for m in only if m not in {r.method for r in plan(cfg)}]:
-    raise UserError(f"study: --only {unknown}: not a method of the plan (choose from {sorted({r.method for r in plan(cfg)})})")
-  todo = [r for r in plan(cfg) if not is_done(cfg, r) and (not only or r.method in only)]
+  runs = plan(cfg)
+  methods = {r.method for r in runs}
+  if unknown := [m for m in only if m not in methods]:
+    raise UserError(f"study: --only {unknown}: not a method of the plan (choose from {sorted(methods)})")
+  unfinished = [r for r in runs if not is_done(cfg, r)]
+  todo = [r for r in unfinished if not only or r.method in only]
   # an interrupted run (its checkpoints exist) resumes before any new one starts
   todo.sort(key=lambda r: not interrupted(cfg, r))
-  pl.log(f"study: {len(plan(cfg)) - len(todo)} of {len(plan(cfg))} runs done; {len(todo)} to go")
+  pl.log(f"study: {len(runs) - len(unfinished)} of {len(runs)} runs done; {len(todo)} to go")
   if not todo:
     return []
   study = Study(cfg)
