@@ -19,6 +19,12 @@ the shipped policy's collisions are rear-ends whose leader was outside it 2-3 s 
 
   bin/train_bc --config configs/bc_shipped.py:data/cache_bc,wide --workdir runs/bc_wide              # 60 min here
 
+The same graph from the start, in the 2.5 h budget (K 32 costs ~5.1 s per update here against 4.2),
+stages `wide_plain` (800 plain updates; the narrow stage 1 had flattened by 600) and `wide_noise`:
+
+  bin/train_bc --config configs/bc_shipped.py:data/cache_bc,wide_plain --workdir runs/bc_wide_plain
+  bin/train_bc --config configs/bc_shipped.py:data/cache_bc,wide_noise --workdir runs/bc_wide_noise
+
 The validation split is the demo's (seed 0, 32 scenes); the training split's first 400 scenes are
 the demo's training split. Checkpoints every 200 updates are all kept (the learning curve's
 closed-loop points are evaluated from them).
@@ -36,8 +42,9 @@ from decompgail_jax.train.bc import default_train_config
 def get_config(arg=None):
   root, _, stage = (arg or "").partition(",")
   root = root or "data/cache_bc"
-  if stage not in ("", "noise", "wide"):
-    raise ValueError(f"unknown bc_shipped stage {stage!r} (choose from noise, wide)")
+  stages = ("noise", "wide", "wide_plain", "wide_noise")
+  if stage and stage not in stages:
+    raise ValueError(f"unknown bc_shipped stage {stage!r} (choose from {', '.join(stages)})")
   c = ml_collections.ConfigDict()
   c.data = default_data_config()
   c.tokens = synthetic_tokens_config()
@@ -52,9 +59,15 @@ def get_config(arg=None):
   if stage == "noise":
     c.train.update(dict(init_checkpoint="runs/bc_shipped", init_step=1200, token_noise_k=16, token_noise_temperature=0.2,
                         num_steps=800, learning_rate=5e-4, warmup_steps=50))
-  if stage == "wide":
-    # the parameter tree does not depend on radii or K, so the narrow policy warm-starts the wide one
+  if stage.startswith("wide"):
+    # SMART-nano's 20 m hides a moving vehicle's leader; the parameter tree does not depend on radii or K
     c.model.update(dict(a2a_radius=60.0, k_agent_agent=32))
+  if stage == "wide":
     c.train.update(dict(init_checkpoint="bc_nano_synthetic", init_step=800, token_noise_k=16, token_noise_temperature=0.2,
                         num_steps=600, learning_rate=5e-4, warmup_steps=50, checkpoint_every=100, eval_every=100))
+  if stage == "wide_plain":
+    c.train.num_steps = 800
+  if stage == "wide_noise":
+    c.train.update(dict(init_checkpoint="runs/bc_wide_plain", init_step=800, token_noise_k=16, token_noise_temperature=0.2,
+                        num_steps=800, learning_rate=5e-4, warmup_steps=50))
   return c
