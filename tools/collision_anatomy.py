@@ -20,6 +20,7 @@ import jax
 import ml_collections
 import numpy as np
 
+from decompgail_jax.configlib import apply_overrides
 from decompgail_jax.demo import pipeline as pl
 from decompgail_jax.metrics import wosac
 from decompgail_jax.models.policy import SmartPolicy
@@ -74,10 +75,7 @@ def main() -> None:
   steps, _ = checkpointing.list_steps(ckpt)
   step = steps[-1] if a.step == "latest" else int(a.step)
   config = ml_collections.ConfigDict(checkpointing.read_checkpoint_config(ckpt, step))
-  for kv in a.set:
-    key, value = kv.split("=", 1)
-    field = key.removeprefix("model.")
-    config.model[field] = type(config.model[field])(value)
+  apply_overrides(config, a.set, source="--set")
   vocab = load_vocabulary(config.tokens)
   mcfg = ModelConfig.from_config(config.model)
   rc = rollout_config()
